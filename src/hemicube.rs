@@ -1,0 +1,442 @@
+//! The hemicube: one row of form factors `F_ij` from a point on shooter `i` to every element `j`.
+//!
+//! Geometry (Cohen & Greenberg 1985; RADIOSITY.md §1): in a local frame at the shooting point
+//! (`z` = normal), a full top face at `z = 1` (`x, y ∈ [−1, 1]`) and four half side faces at
+//! `x = ±1`, `y = ±1` (`z ∈ [0, 1]`), `R` pixels along a full edge (`3R²` pixels in all). Each face is
+//! a 90° perspective view rendered into an item buffer (element id) with a z-buffer; the form factor
+//! to element `j` is the sum of the delta form factors of the pixels it owns.
+//!
+//! Delta form factors are computed **exactly**: each pixel's weight is the point-to-rectangle form
+//! factor of that pixel (Lambert's contour integral, [`crate::analytic::point_to_polygon`]), not the
+//! pixel-centre approximation `ΔA / (π (x² + y² + 1)²)`. Exact weights tile the hemisphere, so they
+//! sum to 1 (to ~1e-12 in f64) at every resolution, where centre weights are off by ≈ 0.54/R².
+//!
+//! Clipping: each face frustum's four side planes, the near plane, and for side faces the shooter's
+//! tangent plane (`z ≥ 0`). The eye sits slightly above the shooter (see the solver), so coplanar
+//! neighbours fall just below the tangent plane and are clipped rather than z-fighting.
+
+use crate::analytic::point_to_polygon;
+use crate::raster::{self, Classify, ClipVertex, Plane, Polygon, ScreenVertex, Viewport};
+use glam::{DVec3, Vec3};
+
+/// Item-buffer value of a pixel that sees nothing (the direction escapes the scene).
+pub const BACKGROUND: u32 = u32::MAX;
+/// Item-buffer value of a pixel that sees the non-radiating side of a single-sided face: the light
+/// landing there is absorbed.
+pub const OCCLUDER: u32 = u32::MAX - 1;
+
+/// The five faces, in the order their buffers are kept.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum FaceKind {
+    Top,
+    PosX,
+    NegX,
+    PosY,
+    NegY,
+}
+
+pub const FACES: [FaceKind; 5] = [FaceKind::Top, FaceKind::PosX, FaceKind::NegX, FaceKind::PosY, FaceKind::NegY];
+
+impl FaceKind {
+    /// Local (x, y, z) → this face's clip space (a, b, w, d): `a`, `b` across the face, `w` along its
+    /// view axis (also the depth `d`). Side faces keep `b = z` (elevation), so all four share one
+    /// weight table.
+    #[inline(always)]
+    fn to_clip(self, p: Vec3) -> [f32; 4] {
+        match self {
+            FaceKind::Top => [p.x, p.y, p.z, p.z],
+            FaceKind::PosX => [p.y, p.z, p.x, p.x],
+            FaceKind::NegX => [p.y, p.z, -p.x, -p.x],
+            FaceKind::PosY => [p.x, p.z, p.y, p.y],
+            FaceKind::NegY => [p.x, p.z, -p.y, -p.y],
+        }
+    }
+
+    fn is_top(self) -> bool {
+        self == FaceKind::Top
+    }
+}
+
+/// Exact delta form factors for one resolution (computed once, shared by every shot).
+#[derive(Clone, Debug)]
+pub struct DeltaFormFactors {
+    pub resolution: usize,
+    /// `R × R`, row `j` spans `y ∈ [−1 + 2j/R, −1 + 2(j+1)/R]`.
+    pub top: Vec<f64>,
+    /// `R × R/2`, row `j` spans elevation `z ∈ [2j/R, 2(j+1)/R]`; the same for all four sides.
+    /// Kept in f64 so the shot-by-shot power balance closes to rounding.
+    pub side: Vec<f64>,
+}
+
+impl DeltaFormFactors {
+    /// `resolution` must be even and at least 2.
+    pub fn new(resolution: usize) -> Self {
+        assert!(resolution >= 2 && resolution.is_multiple_of(2), "hemicube resolution must be even");
+        let r = resolution;
+        let edge = |i: usize| -1.0 + 2.0 * i as f64 / r as f64;
+        let mut top = vec![0.0f64; r * r];
+        // The top face is symmetric in x and y: compute one quadrant, mirror it.
+        let h = r / 2;
+        for j in h..r {
+            for i in h..r {
+                let (x0, x1, y0, y1) = (edge(i), edge(i + 1), edge(j), edge(j + 1));
+                let w = point_to_polygon(
+                    DVec3::ZERO,
+                    DVec3::Z,
+                    &[
+                        DVec3::new(x0, y0, 1.0),
+                        DVec3::new(x1, y0, 1.0),
+                        DVec3::new(x1, y1, 1.0),
+                        DVec3::new(x0, y1, 1.0),
+                    ],
+                );
+                for (jj, ii) in [(j, i), (r - 1 - j, i), (j, r - 1 - i), (r - 1 - j, r - 1 - i)] {
+                    top[jj * r + ii] = w;
+                }
+            }
+        }
+        // Side face on the plane "w = 1" with normal along the elevation axis: points (a, 1, b).
+        let mut side = vec![0.0f64; r * h];
+        for j in 0..h {
+            for i in h..r {
+                let (a0, a1) = (edge(i), edge(i + 1));
+                let (b0, b1) = (2.0 * j as f64 / r as f64, 2.0 * (j + 1) as f64 / r as f64);
+                let w = point_to_polygon(
+                    DVec3::ZERO,
+                    DVec3::Z,
+                    &[
+                        DVec3::new(a0, 1.0, b0),
+                        DVec3::new(a1, 1.0, b0),
+                        DVec3::new(a1, 1.0, b1),
+                        DVec3::new(a0, 1.0, b1),
+                    ],
+                );
+                side[j * r + i] = w;
+                side[j * r + (r - 1 - i)] = w;
+            }
+        }
+        DeltaFormFactors { resolution, top, side }
+    }
+
+    /// Sum over all `3R²` pixels (top once, the side table four times), in f64.
+    pub fn total(&self) -> f64 {
+        let t: f64 = self.top.iter().sum();
+        let s: f64 = self.side.iter().sum();
+        t + 4.0 * s
+    }
+
+    fn weights(&self, face: FaceKind) -> &[f64] {
+        if face.is_top() {
+            &self.top
+        } else {
+            &self.side
+        }
+    }
+}
+
+/// Where one hemicube's light went, as fractions of the shooter's power (they sum to 1).
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct Coverage {
+    /// Landed on radiating element sides (Σ_j F_ij).
+    pub elements: f64,
+    /// Hit the non-radiating back of a single-sided face (absorbed).
+    pub occluders: f64,
+    /// Saw nothing (left the scene).
+    pub escaped: f64,
+}
+
+/// One face's item and depth buffers.
+#[derive(Clone, Debug)]
+struct FaceBuffer {
+    item: Vec<u32>,
+    /// Depth key `1/w`: larger is nearer; 0 is "infinitely far".
+    depth: Vec<f32>,
+}
+
+/// Reusable hemicube rasteriser: no allocation per shot.
+#[derive(Clone, Debug)]
+pub struct Hemicube {
+    pub delta: DeltaFormFactors,
+    buffers: Vec<FaceBuffer>,
+    /// Per-shot scratch: each vertex's face code and projection.
+    vertex_face: Vec<u8>,
+    vertex_screen: Vec<ScreenVertex>,
+}
+
+/// Vertex codes beyond the five faces.
+const BELOW_HORIZON: u8 = 5;
+const INSIDE_NEAR: u8 = 6;
+
+/// The face whose frustum contains local point `p` (ties go to the top, then ±x), or a code saying
+/// it lies below the horizon or nearer than `near`.
+#[inline(always)]
+fn vertex_face(p: Vec3, near: f32) -> u8 {
+    if p.z < 0.0 {
+        return BELOW_HORIZON;
+    }
+    let (ax, ay) = (p.x.abs(), p.y.abs());
+    let (code, w) = if p.z >= ax && p.z >= ay {
+        (0, p.z)
+    } else if ax >= ay {
+        (if p.x > 0.0 { 1 } else { 2 }, ax)
+    } else {
+        (if p.y > 0.0 { 3 } else { 4 }, ay)
+    };
+    if w < near {
+        INSIDE_NEAR
+    } else {
+        code
+    }
+}
+
+/// Z-buffered item write of one projected triangle.
+#[inline(always)]
+fn draw(buf: &mut FaceBuffer, vp: &Viewport, st: &[ScreenVertex; 3], id: u32) {
+    let width = vp.width;
+    raster::fill(st, width, 0..vp.height, |fr| {
+        let i = fr.y * width + fr.x;
+        if fr.z > buf.depth[i] {
+            buf.depth[i] = fr.z;
+            buf.item[i] = id;
+        }
+    });
+}
+
+/// Signals that rendering stopped early because the caller asked.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Interrupted;
+
+/// How many triangles are rasterised between checks of the caller's interrupt flag.
+const INTERRUPT_CHECK_EVERY: usize = 4096;
+
+impl Hemicube {
+    pub fn new(resolution: usize) -> Self {
+        let delta = DeltaFormFactors::new(resolution);
+        let r = resolution;
+        let buffers = FACES
+            .iter()
+            .map(|f| {
+                let n = if f.is_top() { r * r } else { r * r / 2 };
+                FaceBuffer { item: vec![BACKGROUND; n], depth: vec![0.0; n] }
+            })
+            .collect();
+        Hemicube { delta, buffers, vertex_face: Vec::new(), vertex_screen: Vec::new() }
+    }
+
+    pub fn resolution(&self) -> usize {
+        self.delta.resolution
+    }
+
+    /// Renders the item buffers. `local` holds every vertex in the shooter's frame (eye at the origin,
+    /// normal +z); `tris[k]` is drawn with id `ids[k]` (an element, [`OCCLUDER`], or [`BACKGROUND`] to
+    /// skip). Geometry closer than `near` along a face's axis is clipped. `interrupted` is polled every
+    /// few thousand triangles.
+    pub fn render(
+        &mut self,
+        local: &[Vec3],
+        tris: &[[u32; 3]],
+        ids: &[u32],
+        near: f32,
+        interrupted: &dyn Fn() -> bool,
+    ) -> Result<(), Interrupted> {
+        let r = self.delta.resolution;
+        for b in &mut self.buffers {
+            b.item.fill(BACKGROUND);
+            b.depth.fill(0.0);
+        }
+        let common = [
+            Plane { c: [-1.0, 0.0, 1.0, 0.0], k: 0.0 },
+            Plane { c: [1.0, 0.0, 1.0, 0.0], k: 0.0 },
+            Plane { c: [0.0, -1.0, 1.0, 0.0], k: 0.0 },
+            Plane { c: [0.0, 0.0, 0.0, 1.0], k: -near },
+        ];
+        let top_planes = [common[0], common[1], common[2], common[3], Plane { c: [0.0, 1.0, 1.0, 0.0], k: 0.0 }];
+        let side_planes = [common[0], common[1], common[2], common[3], Plane { c: [0.0, 1.0, 0.0, 0.0], k: 0.0 }];
+        let half = r as f32 * 0.5;
+        let top_vp = Viewport { sx: half, cx: half, sy: half, cy: half, width: r, height: r, perspective: true };
+        let side_vp = Viewport { sx: half, cx: half, sy: half, cy: 0.0, width: r, height: r / 2, perspective: true };
+
+        // Per vertex: the one face whose frustum holds it, and its projection there. A triangle whose
+        // three vertices share a face lies inside that frustum (frusta are convex): it is drawn on that
+        // face alone, without clipping, from the same projected vertices the clipping path would
+        // compute, so shared edges stay watertight between the two paths.
+        self.vertex_face.clear();
+        self.vertex_screen.clear();
+        for &p in local {
+            let code = vertex_face(p, near);
+            self.vertex_face.push(code);
+            let screen = if (code as usize) < FACES.len() {
+                let vp = if code == 0 { &top_vp } else { &side_vp };
+                vp.project(&ClipVertex { p: FACES[code as usize].to_clip(p), bary: [0.0; 3] })
+            } else {
+                ScreenVertex::default()
+            };
+            self.vertex_screen.push(screen);
+        }
+
+        for (k, (t, &id)) in tris.iter().zip(ids).enumerate() {
+            if k % INTERRUPT_CHECK_EVERY == INTERRUPT_CHECK_EVERY - 1 && interrupted() {
+                return Err(Interrupted);
+            }
+            if id == BACKGROUND {
+                continue;
+            }
+            let [i0, i1, i2] = t.map(|i| i as usize);
+            let code = self.vertex_face[i0];
+            if (code as usize) < FACES.len() && code == self.vertex_face[i1] && code == self.vertex_face[i2] {
+                let vp = if code == 0 { &top_vp } else { &side_vp };
+                let st = [self.vertex_screen[i0], self.vertex_screen[i1], self.vertex_screen[i2]];
+                draw(&mut self.buffers[code as usize], vp, &st, id);
+                continue;
+            }
+            let p = [local[i0], local[i1], local[i2]];
+            // Entirely on or behind the shooter's tangent plane: invisible from every face.
+            if p[0].z <= 0.0 && p[1].z <= 0.0 && p[2].z <= 0.0 {
+                continue;
+            }
+            for (fi, &face) in FACES.iter().enumerate() {
+                let cv = [
+                    ClipVertex { p: face.to_clip(p[0]), bary: [1.0, 0.0, 0.0] },
+                    ClipVertex { p: face.to_clip(p[1]), bary: [0.0, 1.0, 0.0] },
+                    ClipVertex { p: face.to_clip(p[2]), bary: [0.0, 0.0, 1.0] },
+                ];
+                let (planes, vp) = if face.is_top() { (&top_planes, &top_vp) } else { (&side_planes, &side_vp) };
+                let mut poly = Polygon::triangle(cv);
+                match raster::classify(&cv, planes) {
+                    Classify::Outside => continue,
+                    Classify::Inside => {}
+                    Classify::Straddles => raster::clip(&mut poly, planes),
+                }
+                let buf = &mut self.buffers[fi];
+                raster::for_each_triangle(&poly, vp, |st| draw(buf, vp, st, id));
+            }
+        }
+        Ok(())
+    }
+
+    /// Sums the delta form factors per item into `f` (indexed by element), listing each element that
+    /// received anything once in `touched`, and returns where the rest went.
+    pub fn accumulate(&self, f: &mut [f64], touched: &mut Vec<u32>) -> Coverage {
+        let mut cov = Coverage::default();
+        for (fi, &face) in FACES.iter().enumerate() {
+            let w = self.delta.weights(face);
+            let buf = &self.buffers[fi];
+            for (&id, &dw) in buf.item.iter().zip(w) {
+                match id {
+                    BACKGROUND => cov.escaped += dw,
+                    OCCLUDER => cov.occluders += dw,
+                    e => {
+                        let slot = &mut f[e as usize];
+                        if *slot == 0.0 {
+                            touched.push(e);
+                        }
+                        *slot += dw;
+                        cov.elements += dw;
+                    }
+                }
+            }
+        }
+        cov
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn delta_form_factors_sum_to_one_at_every_resolution() {
+        for r in [2, 4, 8, 16, 32, 64, 100, 128, 256, 512] {
+            let d = DeltaFormFactors::new(r);
+            let total = d.total();
+            assert!((total - 1.0).abs() < 1e-12, "R = {r}: Σ ΔF = {total}");
+        }
+    }
+
+    #[test]
+    fn face_totals_match_the_exact_split() {
+        // RADIOSITY.md §1.2: top 0.554126, each side 0.111468.
+        let d = DeltaFormFactors::new(64);
+        let top: f64 = d.top.iter().sum();
+        let side: f64 = d.side.iter().sum();
+        assert!((top - 0.554126).abs() < 1e-6, "{top}");
+        assert!((side - 0.111468).abs() < 1e-6, "{side}");
+        // Away from the horizon the exact weight is close to the pixel-centre formula
+        // ΔA / (π (x² + y² + 1)²), ΔA = (2/R)².
+        let r = 64;
+        for (i, j) in [(32, 32), (40, 50), (63, 63)] {
+            let (x, y) = (-1.0 + (2 * i + 1) as f64 / r as f64, -1.0 + (2 * j + 1) as f64 / r as f64);
+            let approx = (4.0 / (r * r) as f64) / (std::f64::consts::PI * (x * x + y * y + 1.0).powi(2));
+            let exact = d.top[j * r + i];
+            assert!((exact / approx - 1.0).abs() < 1e-3, "pixel {i},{j}: {exact} vs {approx}");
+        }
+    }
+
+    /// A closed box around the eye: every pixel of every face must be owned by some face of it.
+    #[test]
+    fn a_closed_cube_around_the_eye_covers_every_pixel() {
+        // Unit cube centred near the origin, triangulated, all ids 0..12.
+        let c = [
+            Vec3::new(-1.0, -1.0, -0.3),
+            Vec3::new(1.3, -1.0, -0.3),
+            Vec3::new(1.3, 0.9, -0.3),
+            Vec3::new(-1.0, 0.9, -0.3),
+            Vec3::new(-1.0, -1.0, 1.7),
+            Vec3::new(1.3, -1.0, 1.7),
+            Vec3::new(1.3, 0.9, 1.7),
+            Vec3::new(-1.0, 0.9, 1.7),
+        ];
+        let quads = [[0, 1, 2, 3], [4, 7, 6, 5], [0, 4, 5, 1], [1, 5, 6, 2], [2, 6, 7, 3], [3, 7, 4, 0]];
+        let mut tris = Vec::new();
+        for q in quads {
+            tris.push([q[0], q[1], q[2]]);
+            tris.push([q[0], q[2], q[3]]);
+        }
+        let ids: Vec<u32> = (0..tris.len() as u32).collect();
+        for r in [8, 50, 128] {
+            let mut h = Hemicube::new(r);
+            h.render(&c, &tris, &ids, 1e-4, &|| false).unwrap();
+            let mut f = vec![0.0; tris.len()];
+            let mut touched = Vec::new();
+            let cov = h.accumulate(&mut f, &mut touched);
+            assert!(cov.escaped == 0.0, "R = {r}: {cov:?}");
+            assert!((cov.elements - 1.0).abs() < 1e-6);
+            let mut sorted = touched.clone();
+            sorted.sort_unstable();
+            sorted.dedup();
+            assert_eq!(sorted.len(), touched.len(), "each element listed once");
+        }
+    }
+
+    #[test]
+    fn geometry_behind_the_shooter_contributes_nothing() {
+        let tris = [[0, 1, 2]];
+        let verts = [Vec3::new(-5.0, -5.0, -0.1), Vec3::new(5.0, -5.0, -0.1), Vec3::new(0.0, 5.0, -2.0)];
+        let mut h = Hemicube::new(16);
+        h.render(&verts, &tris, &[0], 1e-4, &|| false).unwrap();
+        let mut f = vec![0.0; 1];
+        let cov = h.accumulate(&mut f, &mut Vec::new());
+        assert_eq!(cov.elements, 0.0);
+        assert!((cov.escaped - 1.0).abs() < 1e-6);
+        // Straddling the tangent plane: only the upper part counts, and it lands on side faces only.
+        let verts = [Vec3::new(-5.0, 1.0, -1.0), Vec3::new(5.0, 1.0, -1.0), Vec3::new(0.0, 1.0, 1.0)];
+        h.render(&verts, &tris, &[0], 1e-4, &|| false).unwrap();
+        let mut f = vec![0.0; 1];
+        h.accumulate(&mut f, &mut Vec::new());
+        let exact = crate::analytic::point_to_polygon(
+            DVec3::ZERO,
+            DVec3::Z,
+            &crate::analytic::clip_to_hemisphere(DVec3::ZERO, DVec3::Z, &verts.map(|v| v.as_dvec3())),
+        );
+        assert!((f[0] - exact).abs() < 0.02 * exact, "{} vs {exact}", f[0]);
+    }
+
+    #[test]
+    fn interruption_is_honoured() {
+        let verts = vec![Vec3::new(0.0, 0.0, 1.0); 3];
+        let tris = vec![[0u32, 1, 2]; 10_000];
+        let ids = vec![0u32; 10_000];
+        let mut h = Hemicube::new(8);
+        assert_eq!(h.render(&verts, &tris, &ids, 1e-4, &|| true), Err(Interrupted));
+    }
+}

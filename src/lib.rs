@@ -1,0 +1,36 @@
+//! hemirad: progressive-refinement hemicube radiosity for glTF 2.0 scenes.
+//!
+//! The modules follow the data, in the order a photon meets them:
+//!
+//! * [`scene`] — glTF import into hemirad's scene IR (world-space triangles, diffuse materials,
+//!   cameras); all URI and buffer handling is ours and safe for uploads.
+//! * [`mesh`] — welding, cleaning and conforming refinement into elements (one per radiating side).
+//! * [`raster`] — clipping and watertight fixed-point scan conversion, shared by the next two.
+//! * [`hemicube`] — exact delta form factors and the five-face item buffer: one row of `F_ij`.
+//! * [`solver`] — progressive refinement (shooting) in power form, with an observer for progress and
+//!   snapshots, cancellation and limits; no IO.
+//! * [`render`] — Gouraud rendering of element radiosity from a camera, supersampled; [`output`]
+//!   turns it into EXR (linear radiance) or PNG (tone-mapped sRGB).
+//! * [`pipeline`] and [`report`] — settings, validation and the JSON report shared by the CLI and
+//!   the server.
+//! * [`analytic`] — exact form factors used to check the rest.
+//!
+//! Units: radiance `L` (W·m⁻²·sr⁻¹) is what glTF emission and image pixels hold; radiosity `B = πL`
+//! (W/m²) is what the solver moves; power `Φ = B·A` (W) is what it conserves. See [`color`].
+
+pub mod analytic;
+pub mod color;
+pub mod hemicube;
+pub mod mesh;
+pub mod output;
+pub mod pipeline;
+pub mod raster;
+pub mod render;
+pub mod report;
+pub mod scene;
+pub mod solver;
+
+/// The shipped Cornell box (`scenes/cornell.gltf`, self-contained), rendered when no scene is given.
+pub const DEFAULT_SCENE: &[u8] = include_bytes!("../scenes/cornell.gltf");
+/// The name the default scene goes by in messages and default output names.
+pub const DEFAULT_SCENE_NAME: &str = "cornell.gltf";

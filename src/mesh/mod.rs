@@ -1,0 +1,452 @@
+//! Meshing: scene surfaces → elements, the unit the solver stores radiosity for.
+//!
+//! The input triangles are welded by exact position across the whole scene, cleaned (zero-area and
+//! non-finite triangles dropped and counted), then refined by conforming longest-edge bisection
+//! ([`refine`]) until no edge is longer than a target length `h` chosen so that the element count
+//! meets the budget. Bisection at shared midpoints keeps the mesh free of T-vertices (no cracks), and
+//! the same routine is what adaptive refinement builds on.
+//!
+//! A geometric triangle is a [`Face`]; each side that radiates is an [`Element`] (one for a single-sided
+//! material, two for a double-sided one, so the two sides of a thin wall keep separate radiosities).
+//! Element radiosity is per RGB channel. For display, element values are averaged to vertices only
+//! within a smoothing group (same surface and side, normals within [`CREASE_ANGLE_DEG`], and the
+//! file's own normals agreeing), so light never bleeds across creases or between materials.
+
+pub mod refine;
+
+use crate::color::Rgb;
+use crate::scene::{Material, Scene, SurfaceSource, MAX_COORDINATE};
+use glam::{DVec3, Vec3};
+use refine::{RefineStats, Tri};
+use std::collections::HashMap;
+
+/// Element corners are averaged into one display vertex only if their faces meet at less than this
+/// angle: 45° keeps tessellated curved surfaces smooth and box corners sharp.
+pub const CREASE_ANGLE_DEG: f64 = 45.0;
+
+/// Normals the file gives at a shared vertex must agree to within this angle for the corners to be
+/// smoothed together: authors split normals exactly where they want a hard edge.
+const AUTHORED_NORMAL_ANGLE_DEG: f64 = 1.0;
+
+/// A triangle is degenerate when its area is below this fraction of its longest edge squared, i.e.
+/// its smallest height is below ~2e-12 of its length: collinear to rounding, its normal undefined.
+/// (Relative to the triangle itself, so one far-off vertex elsewhere cannot condemn the scene.)
+const DEGENERATE_SHAPE: f64 = 1e-12;
+
+/// Element id sentinel: a face side that does not radiate (back of a single-sided surface).
+pub const NO_ELEMENT: u32 = u32::MAX;
+
+/// Which side of a face an element is.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Side {
+    /// The counter-clockwise side (glTF front face).
+    Front,
+    Back,
+}
+
+/// A geometric triangle of the refined mesh.
+#[derive(Clone, Copy, Debug)]
+pub struct Face {
+    /// Welded vertex indices, counter-clockwise seen from the front.
+    pub v: [u32; 3],
+    /// Element of the front side.
+    pub front: u32,
+    /// Element of the back side, or [`NO_ELEMENT`] when the material is single-sided.
+    pub back: u32,
+    pub surface: u32,
+    /// Unit normal of the front side.
+    pub normal: DVec3,
+    /// Plane offset: points `p` on the face satisfy `normal · p = offset`.
+    pub offset: f64,
+}
+
+/// One radiating side of a face: the solver's unknown.
+#[derive(Clone, Copy, Debug)]
+pub struct Element {
+    pub face: u32,
+    pub side: Side,
+    pub surface: u32,
+    /// Centroid, metres.
+    pub centroid: DVec3,
+    /// Unit normal pointing out of the radiating side.
+    pub normal: DVec3,
+    /// Area, m².
+    pub area: f64,
+    /// Diffuse reflectance ρ per channel.
+    pub reflectance: Rgb,
+    /// Emitted radiosity `E = π L_e`, W/m² per channel.
+    pub emission: Rgb,
+}
+
+/// A scene surface as the mesh keeps it, for reports.
+#[derive(Clone, Debug)]
+pub struct SurfaceInfo {
+    pub source: SurfaceSource,
+    pub material: usize,
+    /// Geometric area after cleaning, m² (one side).
+    pub area: f64,
+}
+
+/// Counts from meshing.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct MeshStats {
+    pub input_triangles: usize,
+    pub degenerate_dropped: usize,
+    pub non_finite_dropped: usize,
+    /// Target edge length of the uniform refinement, metres (infinite if nothing was refined).
+    pub target_edge: f64,
+    pub refine: RefineStats,
+}
+
+/// The refined mesh the solver works on.
+#[derive(Clone, Debug)]
+pub struct Mesh {
+    /// Welded vertex positions, metres.
+    pub positions: Vec<DVec3>,
+    pub faces: Vec<Face>,
+    pub elements: Vec<Element>,
+    pub surfaces: Vec<SurfaceInfo>,
+    pub materials: Vec<Material>,
+    /// Smoothing group of corner `k` of element `e` at `3 * e + k` (corner `k` is vertex
+    /// `faces[e.face].v[k]`).
+    pub corner_group: Vec<u32>,
+    pub group_count: usize,
+    /// Length of the scene's bounding-box diagonal, metres.
+    pub extent: f64,
+    pub stats: MeshStats,
+    pub warnings: Vec<String>,
+}
+
+/// How to mesh.
+#[derive(Clone, Copy, Debug)]
+pub struct MeshSettings {
+    /// Most elements to make (both sides of double-sided faces count). The input triangles are never
+    /// merged, so a scene with more of them than this keeps them all (with a warning).
+    pub max_elements: usize,
+}
+
+impl Mesh {
+    /// Builds the mesh of a scene to the element budget.
+    pub fn build(scene: &Scene, settings: &MeshSettings) -> Mesh {
+        let mut warnings = Vec::new();
+        let (positions, tris, mut stats, surfaces) = weld(scene);
+        let extent = {
+            let mut b = crate::scene::Bounds::empty();
+            positions.iter().for_each(|&p| b.grow(p));
+            b.diagonal()
+        };
+        if stats.degenerate_dropped + stats.non_finite_dropped > 0 {
+            warnings.push(format!(
+                "dropped {} zero-area and {} non-finite or out-of-range triangle(s)",
+                stats.degenerate_dropped, stats.non_finite_dropped
+            ));
+        }
+        let sides: Vec<u32> = scene.materials.iter().map(|m| if m.double_sided { 2 } else { 1 }).collect();
+        let side_count = |t: &Tri| sides[surfaces[t.surface as usize].material] as usize;
+        let base: usize = tris.iter().map(side_count).sum();
+
+        let (positions, tris, h, refine_stats) = if base >= settings.max_elements {
+            if base > settings.max_elements {
+                warnings.push(format!(
+                    "the scene has {base} element(s) before refinement, more than the budget of {}; none are split",
+                    settings.max_elements
+                ));
+            }
+            (positions, tris, f64::INFINITY, RefineStats::default())
+        } else {
+            refine::to_budget(positions, tris, settings.max_elements, &|t| side_count(t))
+        };
+        stats.target_edge = h;
+        stats.refine = refine_stats;
+        assemble(scene, positions, &tris, surfaces, stats, extent, warnings)
+    }
+
+    /// Total area of all elements (both sides of double-sided faces), m².
+    pub fn element_area(&self) -> f64 {
+        self.elements.iter().map(|e| e.area).sum()
+    }
+
+    /// Vertex display values: the area-weighted mean of `values` (one per element) over each smoothing
+    /// group, indexed by group.
+    pub fn group_means(&self, values: &[Rgb]) -> Vec<Rgb> {
+        let mut sum = vec![Rgb::ZERO; self.group_count];
+        let mut weight = vec![0.0f64; self.group_count];
+        for (e, el) in self.elements.iter().enumerate() {
+            for k in 0..3 {
+                let g = self.corner_group[3 * e + k] as usize;
+                sum[g] += values[e] * el.area;
+                weight[g] += el.area;
+            }
+        }
+        sum.iter().zip(&weight).map(|(&s, &w)| if w > 0.0 { s / w } else { Rgb::ZERO }).collect()
+    }
+
+    /// Element of `face` on the side that faces point `p`, or [`NO_ELEMENT`].
+    pub fn element_facing(&self, face: &Face, p: DVec3) -> u32 {
+        if face.normal.dot(p) - face.offset > 0.0 {
+            face.front
+        } else {
+            face.back
+        }
+    }
+}
+
+/// Welds vertices by exact position across the scene and drops triangles that cannot radiate.
+fn weld(scene: &Scene) -> (Vec<DVec3>, Vec<Tri>, MeshStats, Vec<SurfaceInfo>) {
+    let mut stats = MeshStats::default();
+    let mut index: HashMap<[u32; 3], u32> = HashMap::new();
+    let mut positions: Vec<DVec3> = Vec::new();
+    let mut tris = Vec::new();
+    let mut surfaces = Vec::with_capacity(scene.surfaces.len());
+    for (si, s) in scene.surfaces.iter().enumerate() {
+        let mut area = 0.0;
+        stats.input_triangles += s.triangles.len();
+        for t in &s.triangles {
+            let p = t.map(|i| s.positions[i as usize]);
+            if p.iter().any(|v| !v.is_finite() || v.abs().max_element() > MAX_COORDINATE) {
+                stats.non_finite_dropped += 1;
+                continue;
+            }
+            let pd = p.map(Vec3::as_dvec3);
+            let cross = (pd[1] - pd[0]).cross(pd[2] - pd[0]);
+            let a = 0.5 * cross.length();
+            let longest2 =
+                pd[0].distance_squared(pd[1]).max(pd[1].distance_squared(pd[2])).max(pd[2].distance_squared(pd[0]));
+            // NaN fails the comparison too.
+            let well_shaped = a > DEGENERATE_SHAPE * longest2;
+            if !well_shaped || !cross.normalize_or_zero().is_normalized() {
+                stats.degenerate_dropped += 1;
+                continue;
+            }
+            let v = p.map(|q| {
+                // +0.0 folds -0.0 into 0.0 so equal positions weld.
+                let key = [(q.x + 0.0).to_bits(), (q.y + 0.0).to_bits(), (q.z + 0.0).to_bits()];
+                *index.entry(key).or_insert_with(|| {
+                    positions.push(q.as_dvec3());
+                    (positions.len() - 1) as u32
+                })
+            });
+            if v[0] == v[1] || v[1] == v[2] || v[0] == v[2] {
+                stats.degenerate_dropped += 1;
+                continue;
+            }
+            let normals = match &s.normals {
+                Some(n) => t.map(|i| n[i as usize]),
+                None => [Vec3::ZERO; 3],
+            };
+            area += a;
+            tris.push(Tri { v, n: normals, surface: si as u32 });
+        }
+        surfaces.push(SurfaceInfo { source: s.source.clone(), material: s.material, area });
+    }
+    (positions, tris, stats, surfaces)
+}
+
+fn assemble(
+    scene: &Scene,
+    positions: Vec<DVec3>,
+    tris: &[Tri],
+    surfaces: Vec<SurfaceInfo>,
+    stats: MeshStats,
+    extent: f64,
+    warnings: Vec<String>,
+) -> Mesh {
+    let mut faces = Vec::with_capacity(tris.len());
+    let mut elements = Vec::with_capacity(tris.len());
+    for (fi, t) in tris.iter().enumerate() {
+        let p = t.v.map(|i| positions[i as usize]);
+        let cross = (p[1] - p[0]).cross(p[2] - p[0]);
+        let area = 0.5 * cross.length();
+        let normal = cross.normalize();
+        let centroid = (p[0] + p[1] + p[2]) / 3.0;
+        let material = &scene.materials[surfaces[t.surface as usize].material];
+        let emission = material.emission.to_radiosity().0;
+        let mut make = |side: Side, normal: DVec3| {
+            elements.push(Element {
+                face: fi as u32,
+                side,
+                surface: t.surface,
+                centroid,
+                normal,
+                area,
+                reflectance: material.reflectance,
+                emission,
+            });
+            (elements.len() - 1) as u32
+        };
+        let front = make(Side::Front, normal);
+        let back = if material.double_sided { make(Side::Back, -normal) } else { NO_ELEMENT };
+        faces.push(Face { v: t.v, front, back, surface: t.surface, normal, offset: normal.dot(p[0]) });
+    }
+    let (corner_group, group_count) = smoothing_groups(&positions, &faces, &elements, tris);
+    Mesh {
+        positions,
+        faces,
+        elements,
+        surfaces,
+        materials: scene.materials.clone(),
+        corner_group,
+        group_count,
+        extent,
+        stats,
+        warnings,
+    }
+}
+
+/// Assigns each element corner a smoothing group (see the module docs). Greedy clustering against
+/// group leaders keeps it linear in the vertex valence.
+fn smoothing_groups(positions: &[DVec3], faces: &[Face], elements: &[Element], tris: &[Tri]) -> (Vec<u32>, usize) {
+    let cos_crease = CREASE_ANGLE_DEG.to_radians().cos();
+    let cos_authored = AUTHORED_NORMAL_ANGLE_DEG.to_radians().cos() as f32;
+    // Corners incident to each vertex (CSR).
+    let mut start = vec![0u32; positions.len() + 1];
+    for f in faces {
+        for &v in &f.v {
+            start[v as usize + 1] += 1;
+        }
+    }
+    for i in 0..positions.len() {
+        start[i + 1] += start[i];
+    }
+    let mut fill = start.clone();
+    let mut incident = vec![(0u32, 0u8); start[positions.len()] as usize];
+    for (fi, f) in faces.iter().enumerate() {
+        for (k, &v) in f.v.iter().enumerate() {
+            incident[fill[v as usize] as usize] = (fi as u32, k as u8);
+            fill[v as usize] += 1;
+        }
+    }
+    let mut group = vec![u32::MAX; 3 * elements.len()];
+    let mut count = 0u32;
+    // (surface, side, leader normal, leader authored normal, group)
+    let mut leaders: Vec<(u32, Side, DVec3, Vec3, u32)> = Vec::new();
+    for v in 0..positions.len() {
+        leaders.clear();
+        for &(fi, k) in &incident[start[v] as usize..start[v + 1] as usize] {
+            let f = &faces[fi as usize];
+            let authored = tris[fi as usize].n[k as usize];
+            for (e, sign) in [(f.front, 1.0), (f.back, -1.0)] {
+                if e == NO_ELEMENT {
+                    continue;
+                }
+                let el = &elements[e as usize];
+                let authored = authored * sign as f32;
+                let found = leaders.iter().find(|(s, side, n, a, _)| {
+                    *s == el.surface
+                        && *side == el.side
+                        && n.dot(el.normal) >= cos_crease
+                        && (a.dot(authored) >= cos_authored || (*a == Vec3::ZERO && authored == Vec3::ZERO))
+                });
+                let g = match found {
+                    Some(l) => l.4,
+                    None => {
+                        leaders.push((el.surface, el.side, el.normal, authored, count));
+                        count += 1;
+                        count - 1
+                    }
+                };
+                group[3 * e as usize + k as usize] = g;
+            }
+        }
+    }
+    (group, count as usize)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::color::Radiance;
+    use crate::scene::Material;
+
+    fn quad_scene(double_sided: bool) -> Scene {
+        let mut s = Scene::new();
+        let m = s.add_material(Material {
+            source: None,
+            reflectance: Rgb::splat(0.5),
+            emission: Radiance::default(),
+            double_sided,
+        });
+        let p = vec![
+            Vec3::new(0.0, 0.0, 0.0),
+            Vec3::new(1.0, 0.0, 0.0),
+            Vec3::new(1.0, 1.0, 0.0),
+            Vec3::new(0.0, 1.0, 0.0),
+        ];
+        s.add_surface("quad", m, p, vec![[0, 1, 2], [0, 2, 3]]).unwrap();
+        s
+    }
+
+    #[test]
+    fn budget_is_met_and_area_kept() {
+        let s = quad_scene(false);
+        for budget in [2, 10, 100, 1000, 5000] {
+            let m = Mesh::build(&s, &MeshSettings { max_elements: budget });
+            assert!(m.elements.len() <= budget.max(2), "{} > {budget}", m.elements.len());
+            assert!(m.elements.len() * 3 >= budget.min(1000), "budget {budget} gave only {}", m.elements.len());
+            assert!((m.element_area() - 1.0).abs() < 1e-12);
+        }
+    }
+
+    #[test]
+    fn double_sided_faces_get_two_elements() {
+        let m = Mesh::build(&quad_scene(true), &MeshSettings { max_elements: 8 });
+        assert_eq!(m.elements.len(), 2 * m.faces.len());
+        let f = &m.faces[0];
+        assert_eq!(m.elements[f.back as usize].normal, -m.elements[f.front as usize].normal);
+        assert_eq!(m.element_facing(f, DVec3::new(0.5, 0.5, 1.0)), f.front);
+        assert_eq!(m.element_facing(f, DVec3::new(0.5, 0.5, -1.0)), f.back);
+    }
+
+    #[test]
+    fn degenerate_and_non_finite_triangles_are_dropped() {
+        let mut s = quad_scene(false);
+        let m = s.add_material(Material::gltf_default());
+        let p = vec![
+            Vec3::ZERO,
+            Vec3::X,
+            Vec3::new(2.0, 0.0, 0.0), // collinear
+            Vec3::new(f32::NAN, 0.0, 0.0),
+            Vec3::Y,
+        ];
+        s.add_surface("bad", m, p, vec![[0, 1, 2], [0, 3, 4], [0, 0, 4], [0, 1, 4]]).unwrap();
+        let mesh = Mesh::build(&s, &MeshSettings { max_elements: 100 });
+        assert_eq!(mesh.stats.degenerate_dropped, 2);
+        assert_eq!(mesh.stats.non_finite_dropped, 1);
+        assert!(mesh.warnings.iter().any(|w| w.contains("zero-area")));
+        assert!(mesh.elements.iter().all(|e| e.area > 0.0 && e.normal.is_finite()));
+    }
+
+    #[test]
+    fn smoothing_splits_creases_and_sides() {
+        // Two quads meeting at 90° in one surface: the shared edge's corners must not share a group.
+        let mut s = Scene::new();
+        let m = s.add_material(Material { double_sided: true, ..Material::gltf_default() });
+        let p = vec![
+            Vec3::new(0.0, 0.0, 0.0),
+            Vec3::new(1.0, 0.0, 0.0),
+            Vec3::new(1.0, 1.0, 0.0),
+            Vec3::new(0.0, 1.0, 0.0),
+            Vec3::new(1.0, 0.0, 1.0),
+            Vec3::new(0.0, 0.0, 1.0),
+        ];
+        s.add_surface("L", m, p, vec![[0, 1, 2], [0, 2, 3], [0, 5, 4], [0, 4, 1]]).unwrap();
+        let mesh = Mesh::build(&s, &MeshSettings { max_elements: 8 });
+        let groups_at = |pos: DVec3| {
+            let v = mesh.positions.iter().position(|&q| q == pos).unwrap() as u32;
+            let mut g = std::collections::BTreeSet::new();
+            for (e, el) in mesh.elements.iter().enumerate() {
+                let f = &mesh.faces[el.face as usize];
+                for k in 0..3 {
+                    if f.v[k] == v {
+                        g.insert(mesh.corner_group[3 * e + k]);
+                    }
+                }
+            }
+            g.len()
+        };
+        // Origin: 2 planes × 2 sides.
+        assert_eq!(groups_at(DVec3::ZERO), 4);
+        // A corner inside one plane: one group per side.
+        assert_eq!(groups_at(DVec3::new(0.0, 1.0, 0.0)), 2);
+    }
+}

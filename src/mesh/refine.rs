@@ -1,0 +1,317 @@
+//! Conforming longest-edge bisection (Rivara 1984).
+//!
+//! A triangle is split at the midpoint of its longest edge into two; a triangle that finds a midpoint
+//! already created on one of its edges (by the neighbour across it) must split too, until no
+//! triangle has a "hanging" vertex on an edge. The result is conforming (every edge is shared whole by
+//! its two triangles: no T-vertices, no cracks), angles stay bounded below by half the input's
+//! smallest angle, and right isosceles triangles (split quads) stay right isosceles. Ties between
+//! equally long edges are broken by a global edge order, so two neighbours always agree.
+
+use glam::{DVec3, Vec3};
+use std::collections::HashMap;
+
+/// A triangle in refinement. `n` are the file's corner normals (zero when it gave none).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Tri {
+    pub v: [u32; 3],
+    pub n: [Vec3; 3],
+    pub surface: u32,
+}
+
+/// Counts for reports and tuning.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct RefineStats {
+    /// Trial refinements run to meet the element budget.
+    pub evaluations: usize,
+    /// Extra passes needed to remove hanging vertices after the first.
+    pub closure_passes: usize,
+}
+
+fn edge_key(a: u32, b: u32) -> u64 {
+    (u64::from(a.min(b)) << 32) | u64::from(a.max(b))
+}
+
+/// Index `i` of the longest edge `(v[i], v[i+1])`, with ties broken by the edge key.
+fn longest_edge(t: &Tri, p: &[DVec3]) -> (usize, f64) {
+    let mut best = (0, -1.0, 0u64);
+    for i in 0..3 {
+        let (a, b) = (t.v[i], t.v[(i + 1) % 3]);
+        let l2 = p[a as usize].distance_squared(p[b as usize]);
+        let key = edge_key(a, b);
+        if l2 > best.1 || (l2 == best.1 && key < best.2) {
+            best = (i, l2, key);
+        }
+    }
+    (best.0, best.1)
+}
+
+struct Bisector<'a> {
+    positions: &'a mut Vec<DVec3>,
+    midpoints: HashMap<u64, u32>,
+}
+
+impl Bisector<'_> {
+    fn hanging(&self, t: &Tri) -> bool {
+        (0..3).any(|i| self.midpoints.contains_key(&edge_key(t.v[i], t.v[(i + 1) % 3])))
+    }
+
+    fn bisect(&mut self, t: &Tri) -> [Tri; 2] {
+        let (i, _) = longest_edge(t, self.positions);
+        let (ia, ib, ic) = (i, (i + 1) % 3, (i + 2) % 3);
+        let (a, b, c) = (t.v[ia], t.v[ib], t.v[ic]);
+        let positions = &mut *self.positions;
+        let m = *self.midpoints.entry(edge_key(a, b)).or_insert_with(|| {
+            positions.push((positions[a as usize] + positions[b as usize]) * 0.5);
+            (positions.len() - 1) as u32
+        });
+        let (na, nb, nc) = (t.n[ia], t.n[ib], t.n[ic]);
+        let nm = (na + nb).normalize_or_zero();
+        [
+            Tri { v: [a, m, c], n: [na, nm, nc], surface: t.surface },
+            Tri { v: [m, b, c], n: [nm, nb, nc], surface: t.surface },
+        ]
+    }
+}
+
+/// Refines `input`, splitting every triangle for which `split` holds (judged again on each child) and
+/// then whatever conformity requires. New vertices are appended to `positions`. Gives up (`None`) as
+/// soon as the result would hold more than `limit` triangles.
+pub fn refine(
+    positions: &mut Vec<DVec3>,
+    input: &[Tri],
+    split: &dyn Fn(&Tri, &[DVec3]) -> bool,
+    limit: usize,
+) -> Option<(Vec<Tri>, usize)> {
+    let mut bis = Bisector { positions, midpoints: HashMap::new() };
+    let mut out = Vec::with_capacity(input.len() * 2);
+    let mut stack: Vec<Tri> = Vec::new();
+    for t in input {
+        stack.push(*t);
+        while let Some(t) = stack.pop() {
+            if split(&t, bis.positions) || bis.hanging(&t) {
+                stack.extend(bis.bisect(&t));
+            } else {
+                out.push(t);
+            }
+            if out.len() + stack.len() > limit {
+                return None;
+            }
+        }
+    }
+    // Triangles finished before a neighbour split their edge now hold a hanging vertex.
+    let mut passes = 0;
+    loop {
+        let mut changed = false;
+        let mut next = Vec::with_capacity(out.len());
+        for t in out.drain(..) {
+            stack.push(t);
+            while let Some(t) = stack.pop() {
+                if bis.hanging(&t) {
+                    changed = true;
+                    stack.extend(bis.bisect(&t));
+                } else {
+                    next.push(t);
+                }
+            }
+        }
+        out = next;
+        if out.len() > limit {
+            return None;
+        }
+        if !changed {
+            break;
+        }
+        passes += 1;
+    }
+    Some((out, passes))
+}
+
+/// Uniform refinement: no edge longer than `h` (`None` past `limit` triangles).
+pub fn uniform(positions: &mut Vec<DVec3>, input: &[Tri], h: f64, limit: usize) -> Option<(Vec<Tri>, usize)> {
+    let h2 = h * h;
+    refine(positions, input, &|t, p| longest_edge(t, p).1 > h2, limit)
+}
+
+/// A refinement that met the budget.
+struct Fit {
+    h: f64,
+    count: usize,
+    positions: Vec<DVec3>,
+    tris: Vec<Tri>,
+}
+
+/// Finds the edge length whose uniform refinement gives the most elements not above `budget`
+/// (elements per triangle from `sides`), by bracketing and bisection on log h. The input must have
+/// fewer elements than the budget.
+pub fn to_budget(
+    positions: Vec<DVec3>,
+    input: Vec<Tri>,
+    budget: usize,
+    sides: &dyn Fn(&Tri) -> usize,
+) -> (Vec<DVec3>, Vec<Tri>, f64, RefineStats) {
+    const STEP: f64 = 1.6;
+    let mut stats = RefineStats::default();
+    let area: f64 = input
+        .iter()
+        .map(|t| {
+            let p = t.v.map(|i| positions[i as usize]);
+            0.5 * (p[1] - p[0]).cross(p[2] - p[0]).length() * sides(t) as f64
+        })
+        .sum();
+    let mut best: Option<Fit> = None;
+    let mut too_fine: Option<f64> = None;
+    // Returns whether `h` met the budget, recording the best fit and the coarsest miss.
+    let mut consider = |h: f64, best: &mut Option<Fit>, too_fine: &mut Option<f64>| -> bool {
+        stats.evaluations += 1;
+        let mut pos = positions.clone();
+        let fit = uniform(&mut pos, &input, h, budget).and_then(|(tris, passes)| {
+            stats.closure_passes = passes;
+            let count: usize = tris.iter().map(sides).sum();
+            (count <= budget).then_some(Fit { h, count, positions: pos, tris })
+        });
+        match fit {
+            Some(f) => {
+                if best.as_ref().is_none_or(|b| f.count > b.count) {
+                    *best = Some(f);
+                }
+                true
+            }
+            None => {
+                if too_fine.is_none_or(|t| h > t) {
+                    *too_fine = Some(h);
+                }
+                false
+            }
+        }
+    };
+    // Right isosceles elements with hypotenuse in (h/√2, h] have area h²/8 … h²/4.
+    let mut h = (6.0 * area / budget as f64).sqrt();
+    let mut fits = consider(h, &mut best, &mut too_fine);
+    for _ in 0..60 {
+        if best.is_some() && too_fine.is_some() {
+            break;
+        }
+        h = if fits { h / STEP } else { h * STEP };
+        fits = consider(h, &mut best, &mut too_fine);
+    }
+    for _ in 0..10 {
+        let (Some(hi), Some(lo)) = (best.as_ref().map(|b| b.h), too_fine) else {
+            break;
+        };
+        if hi / lo < 1.0 + 1e-3 || best.as_ref().is_some_and(|b| b.count == budget) {
+            break;
+        }
+        consider((hi * lo).sqrt(), &mut best, &mut too_fine);
+    }
+    match best {
+        Some(f) => (f.positions, f.tris, f.h, stats),
+        None => (positions, input, f64::INFINITY, stats),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+
+    fn quad() -> (Vec<DVec3>, Vec<Tri>) {
+        let p = vec![
+            DVec3::new(0.0, 0.0, 0.0),
+            DVec3::new(1.0, 0.0, 0.0),
+            DVec3::new(1.0, 1.0, 0.0),
+            DVec3::new(0.0, 1.0, 0.0),
+        ];
+        let t = |v| Tri { v, n: [Vec3::ZERO; 3], surface: 0 };
+        (p, vec![t([0, 1, 2]), t([0, 2, 3])])
+    }
+
+    /// Every edge of a conforming mesh is used by at most two triangles, once in each direction,
+    /// and no vertex lies strictly inside another triangle's edge.
+    fn assert_conforming(p: &[DVec3], tris: &[Tri]) {
+        let mut directed = std::collections::HashSet::new();
+        for t in tris {
+            for i in 0..3 {
+                assert!(directed.insert((t.v[i], t.v[(i + 1) % 3])), "edge used twice in one direction");
+            }
+        }
+        let used: std::collections::HashSet<u32> = tris.iter().flat_map(|t| t.v).collect();
+        for t in tris {
+            for i in 0..3 {
+                let (a, b) = (p[t.v[i] as usize], p[t.v[(i + 1) % 3] as usize]);
+                for &v in &used {
+                    let q = p[v as usize];
+                    if v == t.v[i] || v == t.v[(i + 1) % 3] {
+                        continue;
+                    }
+                    let s = (q - a).dot(b - a) / (b - a).length_squared();
+                    let off = (q - a - (b - a) * s).length();
+                    assert!(!(s > 1e-9 && s < 1.0 - 1e-9 && off < 1e-12), "T-vertex {q:?} on edge {a:?}-{b:?}");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn uniform_refinement_is_conforming_and_area_preserving() {
+        let (mut p, t) = quad();
+        let (out, _) = uniform(&mut p, &t, 0.2, usize::MAX).unwrap();
+        assert!(out.len() >= 32);
+        let area: f64 = out
+            .iter()
+            .map(|t| {
+                let q = t.v.map(|i| p[i as usize]);
+                0.5 * (q[1] - q[0]).cross(q[2] - q[0]).length()
+            })
+            .sum();
+        assert!((area - 1.0).abs() < 1e-12);
+        assert_conforming(&p, &out);
+        for t in &out {
+            assert!(longest_edge(t, &p).1.sqrt() <= 0.2 + 1e-12);
+        }
+    }
+
+    #[test]
+    fn local_refinement_propagates_to_neighbours() {
+        let (mut p, t) = quad();
+        // Split only triangles touching the origin, deeply.
+        let (out, _) = refine(
+            &mut p,
+            &t,
+            &|t, p| t.v.iter().any(|&i| p[i as usize].length() < 1e-12) && longest_edge(t, p).1 > 0.01,
+            usize::MAX,
+        )
+        .unwrap();
+        assert_conforming(&p, &out);
+        assert!(out.len() > 10);
+    }
+
+    proptest! {
+        #[test]
+        fn random_triangle_fans_refine_conformingly(
+            pts in prop::collection::vec((-1.0f64..1.0, -1.0f64..1.0), 3..8),
+            h in 0.2f64..1.0,
+        ) {
+            // A fan around the origin: neighbours share edges with different lengths.
+            let mut p = vec![DVec3::ZERO];
+            let mut angles: Vec<f64> = pts.iter().map(|(x, y)| y.atan2(*x)).collect();
+            angles.sort_by(f64::total_cmp);
+            angles.dedup_by(|a, b| (*a - *b).abs() < 0.2);
+            prop_assume!(angles.len() >= 3);
+            for (i, a) in angles.iter().enumerate() {
+                let r = 0.5 + 0.5 * pts[i % pts.len()].0.abs();
+                p.push(DVec3::new(r * a.cos(), r * a.sin(), 0.0));
+            }
+            let n = angles.len() as u32;
+            let tris: Vec<Tri> = (0..n)
+                .filter(|&i| {
+                    let d = angles[((i + 1) % n) as usize] - angles[i as usize];
+                    d.rem_euclid(std::f64::consts::TAU) < std::f64::consts::PI - 0.1
+                })
+                .map(|i| Tri { v: [0, i + 1, (i + 1) % n + 1], n: [Vec3::ZERO; 3], surface: 0 })
+                .collect();
+            prop_assume!(!tris.is_empty());
+            let (out, _) = uniform(&mut p, &tris, h, usize::MAX).unwrap();
+            assert_conforming(&p, &out);
+        }
+    }
+}

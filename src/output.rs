@@ -1,0 +1,268 @@
+//! Image files: EXR (linear, scene-referred radiance) and PNG (display-ready sRGB).
+//!
+//! EXR keeps the renderer's numbers: RGB radiance in W·m⁻²·sr⁻¹ as 32-bit floats plus coverage in A,
+//! ZIP-compressed, so it compares directly with a path tracer. PNG is for eyes: radiance × exposure,
+//! then a tone curve, then the sRGB transfer function, 8 bits per channel, background black.
+//!
+//! Defaults: exposure [`Exposure::Auto`] — scale so the log-average luminance of covered pixels maps
+//! to middle grey 0.18 (Reinhard et al. 2002's key value); tone curve [`ToneMap::Aces`] — Narkowicz's
+//! 2015 fit of the ACES filmic curve, which keeps highlights (the light) from clipping harshly.
+
+use crate::render::LinearImage;
+use std::io::Cursor;
+use thiserror::Error;
+
+#[derive(Debug, Error)]
+pub enum OutputError {
+    #[error("PNG encoding failed: {0}")]
+    Png(String),
+    #[error("EXR encoding failed: {0}")]
+    Exr(String),
+    #[error("unknown image format {0:?} (use .png or .exr)")]
+    UnknownFormat(String),
+}
+
+/// Middle grey: the display value auto exposure gives the log-average luminance.
+pub const AUTO_EXPOSURE_KEY: f64 = 0.18;
+
+/// How bright to display.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Exposure {
+    /// From the image's log-average luminance (see the module docs).
+    Auto,
+    /// Fixed exposure in stops: radiance × 2^EV.
+    Ev(f64),
+}
+
+/// Tone curve from exposed radiance to display [0, 1].
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ToneMap {
+    /// Narkowicz 2015 ACES fit: x(2.51x + 0.03) / (x(2.43x + 0.59) + 0.14).
+    Aces,
+    /// x / (1 + x).
+    Reinhard,
+    /// min(x, 1): exposure alone decides.
+    Clamp,
+}
+
+/// Display transform for PNG.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Display {
+    pub exposure: Exposure,
+    pub tonemap: ToneMap,
+}
+
+impl Default for Display {
+    fn default() -> Self {
+        Display { exposure: Exposure::Auto, tonemap: ToneMap::Aces }
+    }
+}
+
+/// Image file formats.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Format {
+    Png,
+    Exr,
+}
+
+impl Format {
+    /// From a file name's extension.
+    pub fn from_path(path: &std::path::Path) -> Result<Format, OutputError> {
+        match path.extension().and_then(|e| e.to_str()).map(str::to_ascii_lowercase).as_deref() {
+            Some("png") => Ok(Format::Png),
+            Some("exr") => Ok(Format::Exr),
+            other => Err(OutputError::UnknownFormat(other.unwrap_or("").to_owned())),
+        }
+    }
+
+    pub fn mime(self) -> &'static str {
+        match self {
+            Format::Png => "image/png",
+            Format::Exr => "image/x-exr",
+        }
+    }
+}
+
+fn luminance(p: &[f32; 4]) -> f64 {
+    0.2126 * f64::from(p[0]) + 0.7152 * f64::from(p[1]) + 0.0722 * f64::from(p[2])
+}
+
+/// The linear scale `exposure` stands for on this image.
+pub fn exposure_scale(img: &LinearImage, exposure: Exposure) -> f64 {
+    match exposure {
+        Exposure::Ev(ev) => 2f64.powf(ev),
+        Exposure::Auto => {
+            // Log-average over covered pixels, luminance of the covered part only.
+            const EPS: f64 = 1e-6;
+            let mut sum = 0.0;
+            let mut n = 0usize;
+            for p in &img.pixels {
+                if p[3] > 0.5 {
+                    let l = luminance(p) / f64::from(p[3]);
+                    sum += (l + EPS).ln();
+                    n += 1;
+                }
+            }
+            if n == 0 {
+                return 1.0;
+            }
+            let avg = (sum / n as f64).exp();
+            if avg > 10.0 * EPS {
+                AUTO_EXPOSURE_KEY / avg
+            } else {
+                1.0
+            }
+        }
+    }
+}
+
+impl ToneMap {
+    pub fn apply(self, x: f64) -> f64 {
+        let x = x.max(0.0);
+        match self {
+            ToneMap::Aces => (x * (2.51 * x + 0.03) / (x * (2.43 * x + 0.59) + 0.14)).clamp(0.0, 1.0),
+            ToneMap::Reinhard => x / (1.0 + x),
+            ToneMap::Clamp => x.min(1.0),
+        }
+    }
+}
+
+/// The sRGB transfer function (IEC 61966-2-1) from linear [0, 1].
+pub fn srgb_encode(v: f64) -> f64 {
+    let v = v.clamp(0.0, 1.0);
+    if v <= 0.003_130_8 {
+        12.92 * v
+    } else {
+        1.055 * v.powf(1.0 / 2.4) - 0.055
+    }
+}
+
+/// 8-bit sRGB pixels after exposure and tone mapping (row-major RGB).
+pub fn to_display_rgb8(img: &LinearImage, display: &Display) -> Vec<u8> {
+    let k = exposure_scale(img, display.exposure);
+    let mut out = Vec::with_capacity(img.pixels.len() * 3);
+    for p in &img.pixels {
+        for &c in &p[..3] {
+            let v = srgb_encode(display.tonemap.apply(f64::from(c) * k));
+            out.push((v * 255.0 + 0.5) as u8);
+        }
+    }
+    out
+}
+
+/// Encodes a PNG (8-bit sRGB, opaque).
+pub fn encode_png(img: &LinearImage, display: &Display) -> Result<Vec<u8>, OutputError> {
+    use image::ImageEncoder;
+    let rgb = to_display_rgb8(img, display);
+    let mut buf = Vec::new();
+    image::codecs::png::PngEncoder::new(&mut buf)
+        .write_image(&rgb, img.width as u32, img.height as u32, image::ExtendedColorType::Rgb8)
+        .map_err(|e| OutputError::Png(e.to_string()))?;
+    Ok(buf)
+}
+
+/// Encodes an OpenEXR file: f32 RGBA (linear radiance, coverage), ZIP compression.
+pub fn encode_exr(img: &LinearImage) -> Result<Vec<u8>, OutputError> {
+    use exr::prelude::*;
+    let w = img.width;
+    let mut attrs = LayerAttributes::named("");
+    attrs.software_name = Some(Text::from("hemirad"));
+    attrs.comments = Some(Text::from("linear RGB radiance (W m^-2 sr^-1); A = pixel coverage"));
+    let layer = Layer::new(
+        (img.width, img.height),
+        attrs,
+        Encoding::SMALL_LOSSLESS,
+        SpecificChannels::rgba(|pos: Vec2<usize>| {
+            let p = img.pixels[pos.y() * w + pos.x()];
+            (p[0], p[1], p[2], p[3])
+        }),
+    );
+    let mut cursor = Cursor::new(Vec::new());
+    Image::from_layer(layer).write().to_buffered(&mut cursor).map_err(|e| OutputError::Exr(e.to_string()))?;
+    Ok(cursor.into_inner())
+}
+
+/// Encodes in `format`.
+pub fn encode(img: &LinearImage, format: Format, display: &Display) -> Result<Vec<u8>, OutputError> {
+    match format {
+        Format::Png => encode_png(img, display),
+        Format::Exr => encode_exr(img),
+    }
+}
+
+/// Reads the RGBA of an EXR written by [`encode_exr`] (for tests and comparisons).
+pub fn decode_exr(bytes: &[u8]) -> Result<LinearImage, OutputError> {
+    use exr::prelude::*;
+    let img = exr::prelude::read()
+        .no_deep_data()
+        .largest_resolution_level()
+        .rgba_channels(
+            |res, _| LinearImage {
+                width: res.width(),
+                height: res.height(),
+                pixels: vec![[0.0; 4]; res.width() * res.height()],
+            },
+            |img: &mut LinearImage, pos: Vec2<usize>, (r, g, b, a): (f32, f32, f32, f32)| {
+                let w = img.width;
+                img.pixels[pos.y() * w + pos.x()] = [r, g, b, a];
+            },
+        )
+        .first_valid_layer()
+        .all_attributes()
+        .from_buffered(Cursor::new(bytes))
+        .map_err(|e| OutputError::Exr(e.to_string()))?;
+    Ok(img.layer_data.channel_data.pixels)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn img(v: f32) -> LinearImage {
+        LinearImage { width: 3, height: 2, pixels: vec![[v, v * 0.5, v * 0.25, 1.0]; 6] }
+    }
+
+    #[test]
+    fn srgb_endpoints_and_knee() {
+        assert_eq!(srgb_encode(0.0), 0.0);
+        assert!((srgb_encode(1.0) - 1.0).abs() < 1e-12);
+        // Continuous at the knee.
+        let a = 12.92 * 0.003_130_8;
+        let b = 1.055 * 0.003_130_8f64.powf(1.0 / 2.4) - 0.055;
+        assert!((a - b).abs() < 1e-6);
+        assert!((srgb_encode(0.18) - 0.4614).abs() < 1e-3);
+    }
+
+    #[test]
+    fn tone_curves_are_monotone_and_bounded() {
+        for tm in [ToneMap::Aces, ToneMap::Reinhard, ToneMap::Clamp] {
+            let mut last = -1.0;
+            for i in 0..1000 {
+                let y = tm.apply(i as f64 * 0.05);
+                assert!((0.0..=1.0).contains(&y) && y >= last, "{tm:?}");
+                last = y;
+            }
+        }
+    }
+
+    #[test]
+    fn auto_exposure_maps_log_average_to_middle_grey() {
+        let i = img(2.0);
+        let k = exposure_scale(&i, Exposure::Auto);
+        let lum = 0.2126 * 2.0 + 0.7152 * 1.0 + 0.0722 * 0.5;
+        assert!((k * lum - AUTO_EXPOSURE_KEY).abs() < 1e-4);
+        assert_eq!(exposure_scale(&i, Exposure::Ev(1.0)), 2.0);
+    }
+
+    #[test]
+    fn exr_round_trips_and_png_decodes() {
+        let mut i = img(3.5);
+        i.pixels[4] = [0.0, 1e-8, 123.25, 0.5];
+        let exr = encode_exr(&i).unwrap();
+        let back = decode_exr(&exr).unwrap();
+        assert_eq!(back, i);
+        let png = encode_png(&i, &Display::default()).unwrap();
+        let d = image::load_from_memory(&png).unwrap().to_rgb8();
+        assert_eq!((d.width(), d.height()), (3, 2));
+    }
+}

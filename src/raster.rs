@@ -1,0 +1,397 @@
+//! Polygon clipping and triangle scan conversion shared by the hemicube item buffer and the camera.
+//!
+//! Clip space: a vertex is `(x, y, w, d)` where the visible volume is `|x| ≤ w`, `|y| ≤ w` (each
+//! caller adds its own planes) and `d` is the distance along the view axis that the near plane
+//! limits. Projection divides by `w`; the depth key that is interpolated is affine in screen space
+//! (`1/w` for perspective views).
+//!
+//! Scan conversion snaps vertices to a fixed-point grid of 1/256 pixel and evaluates integer edge
+//! functions at pixel centres, with a top-left style tie rule: a pixel centre exactly on an edge
+//! belongs to exactly one of the two triangles sharing that edge. A watertight mesh therefore covers
+//! every pixel once — no gaps, no double counting — which is what makes hemicube rows sum to 1 in
+//! closed scenes. Clipping computes each edge/plane intersection from the edge's endpoints in a
+//! canonical order, so neighbours that share a clipped edge get bit-identical vertices.
+
+/// Fixed-point subpixel precision: 8 bits.
+const SUBPIXEL: f32 = 256.0;
+const HALF: i64 = 128;
+const ONE: i64 = 256;
+
+/// A vertex before the perspective divide, with its barycentric position in the source triangle.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct ClipVertex {
+    /// `(x, y, w, d)`.
+    pub p: [f32; 4],
+    /// Barycentric coordinates in the original triangle (for attribute interpolation).
+    pub bary: [f32; 3],
+}
+
+/// A half-space `c · p + k ≥ 0` in clip space.
+#[derive(Clone, Copy, Debug)]
+pub struct Plane {
+    pub c: [f32; 4],
+    pub k: f32,
+}
+
+impl Plane {
+    fn distance(&self, p: &[f32; 4]) -> f32 {
+        self.c[0] * p[0] + self.c[1] * p[1] + self.c[2] * p[2] + self.c[3] * p[3] + self.k
+    }
+}
+
+/// Most vertices a triangle can have after clipping by up to six planes.
+pub const MAX_CLIPPED: usize = 9;
+
+/// A convex polygon from clipping, stored inline (no allocation per triangle).
+#[derive(Clone, Copy, Debug)]
+pub struct Polygon {
+    pub v: [ClipVertex; MAX_CLIPPED],
+    pub len: usize,
+}
+
+impl Polygon {
+    pub fn triangle(t: [ClipVertex; 3]) -> Self {
+        let mut v = [ClipVertex::default(); MAX_CLIPPED];
+        v[..3].copy_from_slice(&t);
+        Polygon { v, len: 3 }
+    }
+}
+
+/// Where every vertex is with respect to a plane set.
+pub enum Classify {
+    /// All vertices inside every plane: no clipping needed.
+    Inside,
+    /// All vertices outside one plane: nothing visible.
+    Outside,
+    /// Needs clipping.
+    Straddles,
+}
+
+/// Classifies a triangle against planes (at most 8).
+pub fn classify(t: &[ClipVertex; 3], planes: &[Plane]) -> Classify {
+    let mut all_in = true;
+    for pl in planes {
+        let d = [pl.distance(&t[0].p), pl.distance(&t[1].p), pl.distance(&t[2].p)];
+        if d[0] < 0.0 && d[1] < 0.0 && d[2] < 0.0 {
+            return Classify::Outside;
+        }
+        all_in &= d[0] >= 0.0 && d[1] >= 0.0 && d[2] >= 0.0;
+    }
+    if all_in {
+        Classify::Inside
+    } else {
+        Classify::Straddles
+    }
+}
+
+fn lex_less(a: &[f32; 4], b: &[f32; 4]) -> bool {
+    for i in 0..4 {
+        match a[i].total_cmp(&b[i]) {
+            std::cmp::Ordering::Less => return true,
+            std::cmp::Ordering::Greater => return false,
+            std::cmp::Ordering::Equal => {}
+        }
+    }
+    false
+}
+
+/// The point where edge `a`–`b` crosses the plane, computed from the lexicographically smaller
+/// endpoint so that both triangles sharing the edge get the same bits.
+fn intersect(a: &ClipVertex, da: f32, b: &ClipVertex, db: f32) -> ClipVertex {
+    let (s, ds, e, de) = if lex_less(&a.p, &b.p) { (a, da, b, db) } else { (b, db, a, da) };
+    let t = ds / (ds - de);
+    let mut out = ClipVertex::default();
+    for i in 0..4 {
+        out.p[i] = s.p[i] + (e.p[i] - s.p[i]) * t;
+    }
+    for i in 0..3 {
+        out.bary[i] = s.bary[i] + (e.bary[i] - s.bary[i]) * t;
+    }
+    out
+}
+
+/// Sutherland–Hodgman clipping of a convex polygon by each plane in turn.
+pub fn clip(poly: &mut Polygon, planes: &[Plane]) {
+    for pl in planes {
+        if poly.len == 0 {
+            return;
+        }
+        let mut out = [ClipVertex::default(); MAX_CLIPPED];
+        let mut n = 0;
+        let mut d = [0.0f32; MAX_CLIPPED];
+        for (di, v) in d.iter_mut().zip(&poly.v[..poly.len]) {
+            *di = pl.distance(&v.p);
+        }
+        for i in 0..poly.len {
+            let j = if i + 1 == poly.len { 0 } else { i + 1 };
+            let (vi, vj) = (&poly.v[i], &poly.v[j]);
+            if d[i] >= 0.0 {
+                if n < MAX_CLIPPED {
+                    out[n] = *vi;
+                    n += 1;
+                }
+                if d[j] < 0.0 && n < MAX_CLIPPED {
+                    out[n] = intersect(vi, d[i], vj, d[j]);
+                    n += 1;
+                }
+            } else if d[j] >= 0.0 && n < MAX_CLIPPED {
+                out[n] = intersect(vi, d[i], vj, d[j]);
+                n += 1;
+            }
+        }
+        poly.v = out;
+        poly.len = n;
+    }
+}
+
+/// Maps `x/w`, `y/w` to pixels: `px = sx·x/w + cx`, `py = sy·y/w + cy`.
+#[derive(Clone, Copy, Debug)]
+pub struct Viewport {
+    pub sx: f32,
+    pub cx: f32,
+    pub sy: f32,
+    pub cy: f32,
+    pub width: usize,
+    pub height: usize,
+    /// Depth key: `1/w` (perspective) when true, `−d` (orthographic, `w = 1`) when false.
+    pub perspective: bool,
+}
+
+/// A projected vertex: pixel position, depth key (larger is nearer), `1/w` for perspective-correct
+/// interpolation, and its barycentric position in the source triangle.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct ScreenVertex {
+    pub x: f32,
+    pub y: f32,
+    pub z: f32,
+    pub inv_w: f32,
+    pub bary: [f32; 3],
+}
+
+impl Viewport {
+    pub fn project(&self, v: &ClipVertex) -> ScreenVertex {
+        let inv_w = 1.0 / v.p[2];
+        ScreenVertex {
+            x: self.sx * v.p[0] * inv_w + self.cx,
+            y: self.sy * v.p[1] * inv_w + self.cy,
+            z: if self.perspective { inv_w } else { -v.p[3] },
+            inv_w,
+            bary: v.bary,
+        }
+    }
+}
+
+/// Calls `f` on each fan triangle of a clipped polygon after projection.
+#[inline]
+pub fn for_each_triangle(poly: &Polygon, vp: &Viewport, mut f: impl FnMut(&[ScreenVertex; 3])) {
+    if poly.len < 3 {
+        return;
+    }
+    let first = vp.project(&poly.v[0]);
+    let mut prev = vp.project(&poly.v[1]);
+    for i in 2..poly.len {
+        let cur = vp.project(&poly.v[i]);
+        f(&[first, prev, cur]);
+        prev = cur;
+    }
+}
+
+/// A covered pixel: its coordinates, the interpolated depth key, and the screen-space barycentric
+/// weights of the three vertices (for perspective-correct shading use them with `inv_w`).
+#[derive(Clone, Copy, Debug)]
+pub struct Fragment {
+    pub x: usize,
+    pub y: usize,
+    pub z: f32,
+    pub lambda: [f32; 3],
+}
+
+/// Scan-converts one triangle over pixel rows `rows` (a band of the viewport), calling `f` for every
+/// pixel whose centre it covers under the tie rule. The vertex order `f` sees in `lambda` is the
+/// order given.
+#[inline(always)]
+pub fn fill(t: &[ScreenVertex; 3], width: usize, rows: std::ops::Range<usize>, mut f: impl FnMut(Fragment)) {
+    // floor(x + ½) without a libm call (no SSE4.1 round instruction in the baseline target).
+    let fx = |v: f32| {
+        let r = v * SUBPIXEL + 0.5;
+        let i = r as i64;
+        i - i64::from((i as f32) > r)
+    };
+    let px = [fx(t[0].x), fx(t[1].x), fx(t[2].x)];
+    let py = [fx(t[0].y), fx(t[1].y), fx(t[2].y)];
+    let mut area = (px[1] - px[0]) * (py[2] - py[0]) - (py[1] - py[0]) * (px[2] - px[0]);
+    if area == 0 {
+        return;
+    }
+    // Orient positively; remember the permutation so `lambda` follows the caller's vertex order.
+    let order = if area > 0 { [0, 1, 2] } else { [0, 2, 1] };
+    area = area.abs();
+    let x = order.map(|i| px[i]);
+    let y = order.map(|i| py[i]);
+    let zs = order.map(|i| t[i].z);
+
+    let min_x = x[0].min(x[1]).min(x[2]);
+    let max_x = x[0].max(x[1]).max(x[2]);
+    let min_y = y[0].min(y[1]).min(y[2]);
+    let max_y = y[0].max(y[1]).max(y[2]);
+    // Pixel i has its centre at i·256 + 128.
+    let first = |m: i64| (m - HALF).div_euclid(ONE) + i64::from((m - HALF).rem_euclid(ONE) != 0);
+    let last = |m: i64| (m - HALF).div_euclid(ONE);
+    let x0 = first(min_x).max(0);
+    let x1 = last(max_x).min(width as i64 - 1);
+    let y0 = first(min_y).max(rows.start as i64);
+    let y1 = last(max_y).min(rows.end as i64 - 1);
+    if x0 > x1 || y0 > y1 {
+        return;
+    }
+
+    // Edge k runs from vertex k to vertex k+1; E_k > 0 inside. E_k is the weight of the vertex
+    // opposite, k+2.
+    let edge = |k: usize| {
+        let (a, b) = (k, (k + 1) % 3);
+        let dx = x[b] - x[a];
+        let dy = y[b] - y[a];
+        // Tie rule: an edge owns the centres on it when it runs "down" (dy < 0) or exactly
+        // horizontally to the right; the same edge traversed by the neighbour the other way does not.
+        let bias = if dy < 0 || (dy == 0 && dx > 0) { 0 } else { -1 };
+        (dx, dy, x[a], y[a], bias)
+    };
+    let e = [edge(0), edge(1), edge(2)];
+    let sx = x0 * ONE + HALF;
+    let sy = y0 * ONE + HALF;
+    let eval = |k: usize| {
+        let (dx, dy, ax, ay, bias) = e[k];
+        dx * (sy - ay) - dy * (sx - ax) + bias
+    };
+    let mut row = [eval(0), eval(1), eval(2)];
+    let step_x = [-e[0].1 * ONE, -e[1].1 * ONE, -e[2].1 * ONE];
+    let step_y = [e[0].0 * ONE, e[1].0 * ONE, e[2].0 * ONE];
+
+    // Depth plane z = z0 + λ1 (z1 − z0) + λ2 (z2 − z0), stepped incrementally in f32; λ from the
+    // (unbiased) edge values for callers that interpolate attributes.
+    let inv_area = 1.0 / area as f32;
+    let (dz1, dz2) = (zs[1] - zs[0], zs[2] - zs[0]);
+    let z_at = |w2: i64, w0: i64| zs[0] + (w2 as f32 * inv_area) * dz1 + (w0 as f32 * inv_area) * dz2;
+    // λ1 is E_2 / area and λ2 is E_0 / area, so z's screen gradient follows from the edge steps.
+    let dz_dx = (step_x[2] as f32 * dz1 + step_x[0] as f32 * dz2) * inv_area;
+    let dz_dy = (step_y[2] as f32 * dz1 + step_y[0] as f32 * dz2) * inv_area;
+    let bias = [e[0].4, e[1].4, e[2].4];
+    let mut inverse = [0usize; 3];
+    for (pos, &orig) in order.iter().enumerate() {
+        inverse[orig] = pos;
+    }
+    let mut z_row = z_at(row[2] - bias[2], row[0] - bias[0]);
+    for yy in y0..=y1 {
+        let mut w = row;
+        let mut z = z_row;
+        for xx in x0..=x1 {
+            if (w[0] | w[1] | w[2]) >= 0 {
+                // Unbias for interpolation (the bias only decides ownership).
+                let l2 = (w[0] - bias[0]) as f32 * inv_area; // weight of vertex 2 (opposite edge 0)
+                let l0 = (w[1] - bias[1]) as f32 * inv_area; // weight of vertex 0
+                let l1 = (w[2] - bias[2]) as f32 * inv_area; // weight of vertex 1
+                let lam = [l0, l1, l2];
+                f(Fragment {
+                    x: xx as usize,
+                    y: yy as usize,
+                    z,
+                    lambda: [lam[inverse[0]], lam[inverse[1]], lam[inverse[2]]],
+                });
+            }
+            z += dz_dx;
+            w[0] += step_x[0];
+            w[1] += step_x[1];
+            w[2] += step_x[2];
+        }
+        z_row += dz_dy;
+        row[0] += step_y[0];
+        row[1] += step_y[1];
+        row[2] += step_y[2];
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+
+    fn sv(x: f32, y: f32) -> ScreenVertex {
+        ScreenVertex { x, y, z: 1.0, inv_w: 1.0, bary: [0.0; 3] }
+    }
+
+    fn coverage(tris: &[[ScreenVertex; 3]], w: usize, h: usize) -> Vec<u32> {
+        let mut c = vec![0u32; w * h];
+        for t in tris {
+            fill(t, w, 0..h, |fr| c[fr.y * w + fr.x] += 1);
+        }
+        c
+    }
+
+    #[test]
+    fn a_quad_split_on_pixel_centres_covers_each_pixel_once() {
+        // Vertices on pixel centres put many centres exactly on edges.
+        let (a, b, c, d) = (sv(0.5, 0.5), sv(7.5, 0.5), sv(7.5, 7.5), sv(0.5, 7.5));
+        let cov = coverage(&[[a, b, c], [a, c, d]], 8, 8);
+        assert!(cov.iter().all(|&n| n <= 1));
+        // Covered: the closed square [0.5, 7.5]² owns centres on two of its four sides.
+        assert_eq!(cov.iter().filter(|&&n| n == 1).count(), 49);
+    }
+
+    #[test]
+    fn winding_does_not_matter_and_lambda_follows_input_order() {
+        let t = [sv(0.0, 0.0), sv(8.0, 0.0), sv(0.0, 8.0)];
+        let r = [t[0], t[2], t[1]];
+        assert_eq!(coverage(&[t], 8, 8), coverage(&[r], 8, 8));
+        fill(&r, 8, 0..8, |fr| {
+            let s: f32 = fr.lambda.iter().sum();
+            assert!((s - 1.0).abs() < 1e-5);
+            // r[1] is the vertex at (0, 8): its weight grows with y.
+            assert!((fr.lambda[1] - (fr.y as f32 + 0.5) / 8.0).abs() < 1e-4);
+        });
+    }
+
+    #[test]
+    fn clipping_shared_edges_gives_identical_vertices() {
+        let a = ClipVertex { p: [-3.0, 0.2, 1.0, 1.0], bary: [1.0, 0.0, 0.0] };
+        let b = ClipVertex { p: [2.0, 0.7, 1.5, 1.5], bary: [0.0, 1.0, 0.0] };
+        let planes = [Plane { c: [1.0, 0.0, 1.0, 0.0], k: 0.0 }];
+        let x1 = intersect(&a, planes[0].distance(&a.p), &b, planes[0].distance(&b.p));
+        let x2 = intersect(&b, planes[0].distance(&b.p), &a, planes[0].distance(&a.p));
+        assert_eq!(x1.p, x2.p);
+        let mut poly = Polygon::triangle([a, b, ClipVertex { p: [0.0, 3.0, 2.0, 2.0], bary: [0.0, 0.0, 1.0] }]);
+        clip(&mut poly, &planes);
+        assert_eq!(poly.len, 4);
+        assert!(poly.v[..poly.len].iter().all(|v| planes[0].distance(&v.p) >= -1e-6));
+    }
+
+    proptest! {
+        /// Any fan of triangles around a common vertex, tiling a convex polygon, covers each pixel at
+        /// most once, and every pixel centre strictly inside the polygon exactly once.
+        #[test]
+        fn fans_tile_without_gaps_or_overlaps(
+            cx in 2.0f32..14.0, cy in 2.0f32..14.0,
+            radius in 3.0f32..9.0, n in 3usize..12, phase in 0.0f32..std::f32::consts::TAU,
+        ) {
+            let centre = sv(cx, cy);
+            let ring: Vec<ScreenVertex> = (0..n)
+                .map(|i| {
+                    let a = phase + i as f32 * std::f32::consts::TAU / n as f32;
+                    sv(cx + radius * a.cos(), cy + radius * a.sin())
+                })
+                .collect();
+            let tris: Vec<[ScreenVertex; 3]> = (0..n).map(|i| [centre, ring[i], ring[(i + 1) % n]]).collect();
+            let cov = coverage(&tris, 16, 16);
+            prop_assert!(cov.iter().all(|&c| c <= 1));
+            // Centres well inside the inscribed circle must be covered.
+            let inner = radius * (std::f32::consts::PI / n as f32).cos() - 0.01;
+            for y in 0..16 {
+                for x in 0..16 {
+                    let (px, py) = (x as f32 + 0.5 - cx, y as f32 + 0.5 - cy);
+                    if (px * px + py * py).sqrt() < inner {
+                        prop_assert_eq!(cov[y * 16 + x], 1, "pixel {},{}", x, y);
+                    }
+                }
+            }
+        }
+    }
+}

@@ -1,0 +1,324 @@
+//! Camera rendering of a solved mesh: linear radiance per pixel.
+//!
+//! Each element's radiosity is averaged to its corners within smoothing groups
+//! ([`Mesh::group_means`]) and interpolated across the element (Gouraud, perspective-correct). The
+//! displayed quantity is radiance `L = B/π` (a Lambertian surface looks the same from every
+//! direction), so a pixel here is directly comparable with a path tracer's. Each pixel is the
+//! average over its square footprint, estimated on a regular `s × s` grid of samples — the same
+//! quantity as a box-filtered path-traced pixel. Alpha is the fraction of the footprint covered.
+//!
+//! Single-sided faces seen from behind are culled, as glTF specifies for `doubleSided: false`.
+//! The image is rendered in horizontal bands, in parallel, so memory stays bounded at any size.
+
+use crate::color::Rgb;
+use crate::mesh::{Mesh, NO_ELEMENT};
+use crate::raster::{self, Classify, ClipVertex, Plane, Polygon, ScreenVertex, Viewport};
+use crate::scene::{Camera, Projection};
+use glam::DVec3;
+use rayon::prelude::*;
+use std::f64::consts::PI;
+
+/// Default samples per pixel along each axis (4 × 4 = 16 per pixel).
+pub const DEFAULT_SUPERSAMPLE: usize = 4;
+/// Output rows per band.
+const BAND_ROWS: usize = 8;
+
+/// Image size and sampling.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct RenderSettings {
+    pub width: usize,
+    pub height: usize,
+    /// Samples per pixel along each axis.
+    pub supersample: usize,
+}
+
+/// Linear RGBA: RGB is radiance in W·m⁻²·sr⁻¹, A is coverage in [0, 1]. Row 0 is the top.
+#[derive(Clone, Debug, PartialEq)]
+pub struct LinearImage {
+    pub width: usize,
+    pub height: usize,
+    pub pixels: Vec<[f32; 4]>,
+}
+
+impl LinearImage {
+    pub fn pixel(&self, x: usize, y: usize) -> [f32; 4] {
+        self.pixels[y * self.width + x]
+    }
+}
+
+/// A projected triangle ready for scan conversion, with a radiance per vertex.
+struct ScreenTri {
+    v: [ScreenVertex; 3],
+    color: [[f32; 3]; 3],
+}
+
+/// Renders `radiosity` (one value per element, W/m²) on `mesh` as seen by `camera`.
+pub fn render(mesh: &Mesh, radiosity: &[Rgb], camera: &Camera, settings: &RenderSettings) -> LinearImage {
+    let (w, h, s) = (settings.width, settings.height, settings.supersample.max(1));
+    let (sw, sh) = (w * s, h * s);
+    let corner = mesh.group_means(radiosity);
+    let radiance: Vec<[f32; 3]> = corner.iter().map(|b| (*b / PI).to_f32()).collect();
+
+    let view = View::new(camera, w as f64 / h as f64);
+    let vp = Viewport {
+        sx: sw as f32 * 0.5,
+        cx: sw as f32 * 0.5,
+        sy: -(sh as f32) * 0.5,
+        cy: sh as f32 * 0.5,
+        width: sw,
+        height: sh,
+        perspective: view.perspective,
+    };
+    let planes = [
+        Plane { c: [-1.0, 0.0, 1.0, 0.0], k: 0.0 },
+        Plane { c: [1.0, 0.0, 1.0, 0.0], k: 0.0 },
+        Plane { c: [0.0, -1.0, 1.0, 0.0], k: 0.0 },
+        Plane { c: [0.0, 1.0, 1.0, 0.0], k: 0.0 },
+        Plane { c: [0.0, 0.0, 0.0, 1.0], k: -view.znear },
+    ];
+    let clip: Vec<[f32; 4]> = mesh.positions.iter().map(|p| view.to_clip(*p)).collect();
+
+    let mut tris = Vec::new();
+    for f in &mesh.faces {
+        let e = if view.front_facing(f.normal, f.offset) { f.front } else { f.back };
+        if e == NO_ELEMENT {
+            continue;
+        }
+        let cv = [0, 1, 2].map(|k| {
+            let mut bary = [0.0; 3];
+            bary[k] = 1.0;
+            ClipVertex { p: clip[f.v[k] as usize], bary }
+        });
+        let mut poly = Polygon::triangle(cv);
+        match raster::classify(&cv, &planes) {
+            Classify::Outside => continue,
+            Classify::Inside => {}
+            Classify::Straddles => raster::clip(&mut poly, &planes),
+        }
+        let corners = [0, 1, 2].map(|k| radiance[mesh.corner_group[3 * e as usize + k] as usize]);
+        raster::for_each_triangle(&poly, &vp, |st| {
+            let color = st.map(|v| {
+                let mut c = [0.0f32; 3];
+                for (k, corner) in corners.iter().enumerate() {
+                    for ch in 0..3 {
+                        c[ch] += v.bary[k] * corner[ch];
+                    }
+                }
+                c
+            });
+            tris.push(ScreenTri { v: *st, color });
+        });
+    }
+
+    // Bin triangles by band of sample rows.
+    let band_samples = BAND_ROWS * s;
+    let bands = sh.div_ceil(band_samples);
+    let mut bins: Vec<Vec<u32>> = vec![Vec::new(); bands];
+    for (i, t) in tris.iter().enumerate() {
+        let y0 = t.v.iter().map(|v| v.y).fold(f32::INFINITY, f32::min).max(0.0);
+        let y1 = t.v.iter().map(|v| v.y).fold(f32::NEG_INFINITY, f32::max).min(sh as f32);
+        // Off screen vertically (or NaN).
+        if y0.partial_cmp(&y1).is_none_or(|o| o == std::cmp::Ordering::Greater) {
+            continue;
+        }
+        let b0 = (y0 as usize / band_samples).min(bands - 1);
+        let b1 = (y1 as usize / band_samples).min(bands - 1);
+        for bin in &mut bins[b0..=b1] {
+            bin.push(i as u32);
+        }
+    }
+
+    let mut pixels = vec![[0.0f32; 4]; w * h];
+    pixels.par_chunks_mut(BAND_ROWS * w).zip(bins.par_iter()).enumerate().for_each(|(band, (out, bin))| {
+        let row0 = band * band_samples;
+        let rows = row0..(row0 + band_samples).min(sh);
+        let n = rows.len() * sw;
+        let mut depth = vec![f32::NEG_INFINITY; n];
+        let mut color = vec![[0.0f32; 3]; n];
+        for &ti in bin {
+            let t = &tris[ti as usize];
+            raster::fill(&t.v, sw, rows.clone(), |fr| {
+                let i = (fr.y - row0) * sw + fr.x;
+                if fr.z > depth[i] {
+                    depth[i] = fr.z;
+                    // Perspective-correct weights: λ_k / w_k, renormalised.
+                    let q = [fr.lambda[0] * t.v[0].inv_w, fr.lambda[1] * t.v[1].inv_w, fr.lambda[2] * t.v[2].inv_w];
+                    let sum = q[0] + q[1] + q[2];
+                    let mut c = [0.0f32; 3];
+                    if sum > 0.0 {
+                        for (qk, corner) in q.iter().zip(&t.color) {
+                            for (ci, cc) in c.iter_mut().zip(corner) {
+                                *ci += qk / sum * cc;
+                            }
+                        }
+                    }
+                    color[i] = c;
+                }
+            });
+        }
+        let inv = 1.0 / (s * s) as f32;
+        for (py, out_row) in out.chunks_mut(w).enumerate() {
+            for (px, o) in out_row.iter_mut().enumerate() {
+                let mut acc = [0.0f32; 4];
+                for sy in 0..s {
+                    for sx in 0..s {
+                        let i = (py * s + sy) * sw + px * s + sx;
+                        if depth[i] > f32::NEG_INFINITY {
+                            acc[0] += color[i][0];
+                            acc[1] += color[i][1];
+                            acc[2] += color[i][2];
+                            acc[3] += 1.0;
+                        }
+                    }
+                }
+                *o = acc.map(|a| a * inv);
+            }
+        }
+    });
+    LinearImage { width: w, height: h, pixels }
+}
+
+/// A camera reduced to what projection needs.
+struct View {
+    eye: DVec3,
+    right: DVec3,
+    up: DVec3,
+    forward: DVec3,
+    /// Clip-space scale of view x and y.
+    scale_x: f64,
+    scale_y: f64,
+    perspective: bool,
+    znear: f32,
+}
+
+impl View {
+    fn new(cam: &Camera, image_aspect: f64) -> Self {
+        let forward = cam.forward.as_dvec3().normalize();
+        let right = forward.cross(cam.up.as_dvec3()).normalize();
+        let up = right.cross(forward);
+        match cam.projection {
+            Projection::Perspective { yfov, znear, .. } => {
+                let t = (f64::from(yfov) * 0.5).tan();
+                View {
+                    eye: cam.eye.as_dvec3(),
+                    right,
+                    up,
+                    forward,
+                    scale_x: 1.0 / (t * image_aspect),
+                    scale_y: 1.0 / t,
+                    perspective: true,
+                    znear: znear.max(1e-6),
+                }
+            }
+            Projection::Orthographic { ymag, znear, .. } => View {
+                eye: cam.eye.as_dvec3(),
+                right,
+                up,
+                forward,
+                scale_x: 1.0 / (f64::from(ymag) * image_aspect),
+                scale_y: 1.0 / f64::from(ymag),
+                perspective: false,
+                znear,
+            },
+        }
+    }
+
+    fn to_clip(&self, p: DVec3) -> [f32; 4] {
+        let d = p - self.eye;
+        let (x, y, z) = (d.dot(self.right), d.dot(self.up), d.dot(self.forward));
+        let w = if self.perspective { z } else { 1.0 };
+        [(x * self.scale_x) as f32, (y * self.scale_y) as f32, w as f32, z as f32]
+    }
+
+    /// Whether the camera sees the front (counter-clockwise) side of a face with this plane.
+    fn front_facing(&self, normal: DVec3, offset: f64) -> bool {
+        if self.perspective {
+            normal.dot(self.eye) - offset > 0.0
+        } else {
+            normal.dot(self.forward) < 0.0
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::color::Radiance;
+    use crate::mesh::{MeshSettings, Side};
+    use crate::scene::{Material, Scene};
+    use glam::Vec3;
+
+    fn square_scene(double_sided: bool) -> Scene {
+        let mut s = Scene::new();
+        let m = s.add_material(Material {
+            source: None,
+            reflectance: Rgb::splat(0.5),
+            emission: Radiance(Rgb::ONE),
+            double_sided,
+        });
+        let p = vec![
+            Vec3::new(-1.0, -1.0, 0.0),
+            Vec3::new(1.0, -1.0, 0.0),
+            Vec3::new(1.0, 1.0, 0.0),
+            Vec3::new(-1.0, 1.0, 0.0),
+        ];
+        s.add_surface("sq", m, p, vec![[0, 1, 2], [0, 2, 3]]).unwrap();
+        s
+    }
+
+    fn camera(z: f32, fov_deg: f32) -> Camera {
+        Camera {
+            source: None,
+            node: None,
+            eye: Vec3::new(0.0, 0.0, z),
+            forward: Vec3::new(0.0, 0.0, -z.signum()),
+            up: Vec3::Y,
+            projection: Projection::Perspective { yfov: fov_deg.to_radians(), aspect: None, znear: 0.01 },
+        }
+    }
+
+    #[test]
+    fn a_uniform_square_renders_its_radiance_without_cracks() {
+        let mesh = Mesh::build(&square_scene(false), &MeshSettings { max_elements: 200 });
+        let b: Vec<Rgb> = mesh.elements.iter().map(|_| Rgb::new(PI, 2.0 * PI, 0.5 * PI)).collect();
+        // The square fills the view: every pixel must be covered and read L = B/π.
+        let img = render(&mesh, &b, &camera(0.5, 60.0), &RenderSettings { width: 33, height: 17, supersample: 3 });
+        for p in &img.pixels {
+            assert!((p[3] - 1.0).abs() < 1e-6, "hole: {p:?}");
+            assert!((p[0] - 1.0).abs() < 1e-5 && (p[1] - 2.0).abs() < 1e-5 && (p[2] - 0.5).abs() < 1e-5, "{p:?}");
+        }
+    }
+
+    #[test]
+    fn single_sided_backs_are_culled_and_double_sided_show_their_back() {
+        let ss = RenderSettings { width: 8, height: 8, supersample: 2 };
+        let one = Mesh::build(&square_scene(false), &MeshSettings { max_elements: 2 });
+        let b = vec![Rgb::splat(PI); one.elements.len()];
+        let img = render(&one, &b, &camera(-3.0, 20.0), &ss);
+        assert!(img.pixels.iter().all(|p| p[3] == 0.0));
+
+        let two = Mesh::build(&square_scene(true), &MeshSettings { max_elements: 4 });
+        let b: Vec<Rgb> = two
+            .elements
+            .iter()
+            .map(|e| if e.side == Side::Back { Rgb::splat(2.0 * PI) } else { Rgb::splat(PI) })
+            .collect();
+        let back = render(&two, &b, &camera(-3.0, 20.0), &ss);
+        let front = render(&two, &b, &camera(3.0, 20.0), &ss);
+        assert!((back.pixel(4, 4)[0] - 2.0).abs() < 1e-5);
+        assert!((front.pixel(4, 4)[0] - 1.0).abs() < 1e-5);
+    }
+
+    #[test]
+    fn partial_coverage_is_the_footprint_average() {
+        // A square seen small in the middle: total coverage × pixel area = its projected area.
+        let mesh = Mesh::build(&square_scene(false), &MeshSettings { max_elements: 2 });
+        let b = vec![Rgb::splat(PI); mesh.elements.len()];
+        let fov = 90.0f32;
+        let img = render(&mesh, &b, &camera(4.0, fov), &RenderSettings { width: 64, height: 64, supersample: 8 });
+        let covered: f32 = img.pixels.iter().map(|p| p[3]).sum();
+        // Square half-width 1 at distance 4 with tan(45°) = 1: half-width 0.25 of the image half-width.
+        let expected = (64.0 * 0.25) * (64.0 * 0.25);
+        assert!((covered - expected).abs() < 0.01 * expected, "{covered} vs {expected}");
+    }
+}

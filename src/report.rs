@@ -1,0 +1,201 @@
+//! The JSON report of a solve: what was meshed, how the solve went, where the energy went, and the
+//! mean radiosity of every surface. Wire types live here, apart from the core types, so the format
+//! can stay stable while internals change.
+
+use crate::color::{Radiosity, Rgb};
+use crate::mesh::Side;
+use crate::pipeline::{Prepared, Timings};
+use crate::scene::Named;
+use crate::solver::{Energy, Progress, StopReason};
+use serde::Serialize;
+
+#[derive(Clone, Debug, Serialize, PartialEq)]
+pub struct NamedRef {
+    pub index: usize,
+    pub name: Option<String>,
+}
+
+impl From<&Named> for NamedRef {
+    fn from(n: &Named) -> Self {
+        NamedRef { index: n.index, name: n.name.clone() }
+    }
+}
+
+/// Area-weighted means over one side of a surface.
+#[derive(Clone, Debug, Serialize, PartialEq)]
+pub struct SideValues {
+    /// W/m², RGB.
+    pub radiosity: [f64; 3],
+    /// W·m⁻²·sr⁻¹, RGB (radiosity / π).
+    pub radiance: [f64; 3],
+}
+
+#[derive(Clone, Debug, Serialize, PartialEq)]
+pub struct SurfaceReport {
+    pub node: Option<NamedRef>,
+    pub mesh: Option<NamedRef>,
+    pub primitive: usize,
+    /// `null` for glTF's default material.
+    pub material: Option<NamedRef>,
+    /// m², one side.
+    pub area: f64,
+    /// Mean over the front side (the solved radiosity, without the ambient estimate).
+    pub radiosity: [f64; 3],
+    pub radiance: [f64; 3],
+    /// The back side of a double-sided surface.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub back: Option<SideValues>,
+}
+
+#[derive(Clone, Debug, Serialize, PartialEq)]
+pub struct TimingsReport {
+    pub import: f64,
+    pub mesh: f64,
+    pub solve: f64,
+    pub render: f64,
+    pub encode: f64,
+}
+
+/// Power, W per RGB channel.
+#[derive(Clone, Debug, Serialize, PartialEq)]
+pub struct EnergyReport {
+    pub emitted: [f64; 3],
+    pub absorbed: [f64; 3],
+    pub escaped: [f64; 3],
+    pub unshot: [f64; 3],
+}
+
+#[derive(Clone, Debug, Serialize, PartialEq)]
+pub struct SettingsReport {
+    pub width: usize,
+    pub height: usize,
+    pub elements: usize,
+    pub hemicube: usize,
+    pub threshold: f64,
+    pub max_shots: Option<u64>,
+    pub time_limit: Option<f64>,
+    pub camera: Option<usize>,
+    pub supersample: usize,
+}
+
+#[derive(Clone, Debug, Serialize, PartialEq)]
+pub struct SceneReport {
+    pub triangles: usize,
+    pub faces: usize,
+    pub emitters: usize,
+    pub cameras: usize,
+    /// Edge length the uniform mesh was refined to, metres (`null` if unrefined).
+    pub target_edge: Option<f64>,
+}
+
+#[derive(Clone, Debug, Serialize, PartialEq)]
+pub struct Report {
+    pub elements: usize,
+    pub shots: u64,
+    pub unshot_fraction: f64,
+    pub stop_reason: &'static str,
+    pub timings: TimingsReport,
+    pub warnings: Vec<String>,
+    pub surfaces: Vec<SurfaceReport>,
+    pub settings: SettingsReport,
+    pub scene: SceneReport,
+    pub energy: EnergyReport,
+    /// Irradiance the displayed images add for not-yet-shot light (ambient term), W/m² RGB.
+    pub ambient_irradiance: [f64; 3],
+    /// Largest Σ_j F_ij of any shot (≤ 1; 1 in a closed scene).
+    pub max_row_sum: f64,
+}
+
+/// Everything a report is made from.
+pub struct ReportInput<'a> {
+    pub prepared: &'a Prepared,
+    pub radiosity: &'a [Rgb],
+    pub progress: Progress,
+    pub stop: StopReason,
+    pub energy: Energy,
+    pub ambient: Rgb,
+    pub max_row_sum: f64,
+    pub timings: Timings,
+}
+
+impl Report {
+    pub fn build(input: &ReportInput<'_>) -> Report {
+        let p = input.prepared;
+        let mesh = &p.mesh;
+        let n = mesh.surfaces.len();
+        // Per surface and side: Σ A B, Σ A.
+        let mut acc = vec![[(Rgb::ZERO, 0.0f64); 2]; n];
+        for (e, b) in mesh.elements.iter().zip(input.radiosity) {
+            let side = usize::from(e.side == Side::Back);
+            let slot = &mut acc[e.surface as usize][side];
+            slot.0 += *b * e.area;
+            slot.1 += e.area;
+        }
+        let values = |(sum, area): (Rgb, f64)| {
+            let b = if area > 0.0 { sum / area } else { Rgb::ZERO };
+            SideValues { radiosity: b.to_array(), radiance: Radiosity(b).to_radiance().0.to_array() }
+        };
+        let surfaces = mesh
+            .surfaces
+            .iter()
+            .zip(&acc)
+            .map(|(s, a)| {
+                let material = &mesh.materials[s.material];
+                let front = values(a[0]);
+                SurfaceReport {
+                    node: s.source.node.as_ref().map(NamedRef::from),
+                    mesh: s.source.mesh.as_ref().map(NamedRef::from),
+                    primitive: s.source.primitive,
+                    material: material.source.as_ref().map(NamedRef::from),
+                    area: s.area,
+                    radiosity: front.radiosity,
+                    radiance: front.radiance,
+                    back: material.double_sided.then(|| values(a[1])),
+                }
+            })
+            .collect();
+        let t = input.timings;
+        let st = &p.settings;
+        Report {
+            elements: mesh.elements.len(),
+            shots: input.progress.shots,
+            unshot_fraction: input.progress.unshot_fraction,
+            stop_reason: input.stop.as_str(),
+            timings: TimingsReport {
+                import: t.import,
+                mesh: t.mesh,
+                solve: t.solve,
+                render: t.render,
+                encode: t.encode,
+            },
+            warnings: p.warnings.clone(),
+            surfaces,
+            settings: SettingsReport {
+                width: p.width,
+                height: p.height,
+                elements: st.elements,
+                hemicube: st.hemicube,
+                threshold: st.threshold,
+                max_shots: st.max_shots,
+                time_limit: st.time_limit,
+                camera: st.camera,
+                supersample: st.supersample,
+            },
+            scene: SceneReport {
+                triangles: p.triangles,
+                faces: mesh.faces.len(),
+                emitters: p.emitters,
+                cameras: p.cameras,
+                target_edge: mesh.stats.target_edge.is_finite().then_some(mesh.stats.target_edge),
+            },
+            energy: EnergyReport {
+                emitted: input.energy.emitted.to_array(),
+                absorbed: input.energy.absorbed.to_array(),
+                escaped: input.energy.escaped.to_array(),
+                unshot: input.energy.unshot.to_array(),
+            },
+            ambient_irradiance: input.ambient.to_array(),
+            max_row_sum: input.max_row_sum,
+        }
+    }
+}

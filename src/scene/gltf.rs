@@ -1,0 +1,702 @@
+//! glTF 2.0 (`.gltf` and `.glb`) → [`Scene`].
+//!
+//! The gltf crate parses and validates the JSON; everything that touches bytes is checked here first,
+//! because gltf 1.4.1 trusts its input in places (SERVICE.md §1.6): buffers are resolved by our own
+//! code ([`super::uri`]), every accessor's extent is bounds-checked with overflow-checked arithmetic
+//! before the crate's reader sees it, index values are checked against the vertex count, and the node
+//! graph is walked iteratively with a visited set (a cycle passes the crate's validation). The whole
+//! import additionally runs under `catch_unwind`, so a panic left in the crate becomes an error.
+
+use super::uri::{self, Resolve, Target};
+use super::{
+    Camera, Material, Named, Projection, Scene, SceneError, SceneStats, Surface, SurfaceSource, MAX_REFLECTANCE,
+};
+use crate::color::{Radiance, Rgb};
+use glam::{DMat3, DMat4, DQuat, DVec3, Vec3};
+use gltf::accessor::{DataType, Dimensions};
+use gltf::mesh::Mode;
+use std::collections::HashMap;
+use std::path::Path;
+
+/// Caps that keep a hostile or accidental file from exhausting memory. All are checked against the
+/// sizes the file declares, before the data is allocated.
+#[derive(Clone, Debug)]
+pub struct ImportLimits {
+    /// Largest scene or buffer file accepted, bytes.
+    pub max_file_bytes: u64,
+    /// Triangles in the scene as instanced by its nodes.
+    pub max_triangles: u64,
+    /// Node instances visited in the scene graph.
+    pub max_nodes: usize,
+    /// Deepest node nesting accepted.
+    pub max_depth: usize,
+    /// Camera instances.
+    pub max_cameras: usize,
+}
+
+impl Default for ImportLimits {
+    fn default() -> Self {
+        ImportLimits {
+            max_file_bytes: 2 << 30,
+            max_triangles: 20_000_000,
+            max_nodes: 1_000_000,
+            max_depth: 256,
+            max_cameras: 1024,
+        }
+    }
+}
+
+/// Reads a `.gltf` or `.glb` file; relative URIs resolve only inside the file's folder.
+pub fn load_file(path: &Path, limits: &ImportLimits) -> Result<Scene, SceneError> {
+    let label = path.display().to_string();
+    let io_err = |source| SceneError::Io { path: label.clone(), source };
+    let meta = std::fs::metadata(path).map_err(io_err)?;
+    if meta.len() > limits.max_file_bytes {
+        return Err(SceneError::TooLarge {
+            file: label,
+            what: "the file size in bytes".into(),
+            actual: meta.len(),
+            limit: limits.max_file_bytes,
+        });
+    }
+    let bytes = std::fs::read(path).map_err(io_err)?;
+    let folder = match path.parent() {
+        Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
+        _ => std::path::PathBuf::from("."),
+    };
+    let resolver = super::DirResolver::new(&folder).map_err(io_err)?;
+    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or(label);
+    load_slice(&bytes, &resolver, &name, limits)
+}
+
+/// Reads glTF from bytes. `file` names the input in errors; external URIs go through `resolver`.
+pub fn load_slice(
+    bytes: &[u8],
+    resolver: &dyn Resolve,
+    file: &str,
+    limits: &ImportLimits,
+) -> Result<Scene, SceneError> {
+    match std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| import(bytes, resolver, file, limits))) {
+        Ok(result) => result,
+        Err(panic) => {
+            let reason = panic
+                .downcast_ref::<&str>()
+                .map(|s| (*s).to_owned())
+                .or_else(|| panic.downcast_ref::<String>().cloned())
+                .unwrap_or_else(|| "unknown panic".to_owned());
+            Err(SceneError::ReaderPanic { file: file.to_owned(), reason })
+        }
+    }
+}
+
+/// Extensions we read, or may ignore without changing what a diffuse renderer shows.
+const SUPPORTED_REQUIRED: &[&str] =
+    &["KHR_materials_emissive_strength", "KHR_texture_transform", "KHR_lights_punctual"];
+
+fn import(bytes: &[u8], resolver: &dyn Resolve, file: &str, limits: &ImportLimits) -> Result<Scene, SceneError> {
+    if bytes.is_empty() {
+        return Err(SceneError::Parse { file: file.into(), reason: "the file is empty".into() });
+    }
+    let gltf = gltf::Gltf::from_slice(bytes).map_err(|e| parse_error(bytes, file, e))?;
+    let doc = &gltf.document;
+    for ext in doc.extensions_required() {
+        if !SUPPORTED_REQUIRED.contains(&ext) {
+            return Err(SceneError::Unsupported {
+                file: file.into(),
+                reason: format!("the file requires extension {ext}, which hemirad does not support"),
+            });
+        }
+    }
+
+    let scene_def = doc
+        .default_scene()
+        .or_else(|| doc.scenes().next())
+        .ok_or_else(|| SceneError::Invalid(format!("{file}: the file defines no scene")))?;
+
+    let mut ctx = Importer {
+        file,
+        limits,
+        buffers: vec![None; doc.buffers().count()],
+        blob: gltf.blob.as_deref(),
+        resolver,
+        scene: Scene::new(),
+        material_map: HashMap::new(),
+        material_warnings: Vec::new(),
+        dropped_normals: 0,
+        ignored: Ignored::default(),
+    };
+
+    // Depth-first walk of the node forest with an explicit stack: no recursion to overflow, and a
+    // visited mark so a cyclic or shared node is an error rather than a hang.
+    let mut visited = vec![false; doc.nodes().count()];
+    let mut stack: Vec<(gltf::Node, DMat4, usize)> = scene_def.nodes().map(|n| (n, DMat4::IDENTITY, 0)).collect();
+    stack.reverse();
+    let mut instances = 0usize;
+    while let Some((node, parent, depth)) = stack.pop() {
+        let named = Named { index: node.index(), name: node.name().map(str::to_owned) };
+        if std::mem::replace(&mut visited[node.index()], true) {
+            return Err(SceneError::Node {
+                file: file.into(),
+                node: named.to_string(),
+                reason: "is reached twice in the scene graph (a cycle, or a node with two parents)".into(),
+            });
+        }
+        if depth > limits.max_depth {
+            return Err(SceneError::TooLarge {
+                file: file.into(),
+                what: "the node nesting depth".into(),
+                actual: depth as u64,
+                limit: limits.max_depth as u64,
+            });
+        }
+        instances += 1;
+        if instances > limits.max_nodes {
+            return Err(SceneError::TooLarge {
+                file: file.into(),
+                what: "the number of nodes in the scene".into(),
+                actual: instances as u64,
+                limit: limits.max_nodes as u64,
+            });
+        }
+        let world = parent * local_matrix(&node, file, &named)?;
+        if let Some(mesh) = node.mesh() {
+            if node.skin().is_some() {
+                ctx.ignored.skins += 1;
+            }
+            ctx.mesh(&named, &mesh, &world)?;
+        }
+        if let Some(cam) = node.camera() {
+            ctx.camera(&named, &cam, &world)?;
+        }
+        if node.light().is_some() {
+            ctx.ignored.punctual_lights += 1;
+        }
+        for child in node.children().collect::<Vec<_>>().into_iter().rev() {
+            stack.push((child, world, depth + 1));
+        }
+    }
+    if doc.animations().next().is_some() {
+        ctx.ignored.animations = true;
+    }
+    ctx.finish()
+}
+
+fn parse_error(bytes: &[u8], file: &str, e: gltf::Error) -> SceneError {
+    match e {
+        gltf::Error::Validation(errors) => {
+            // Name unsupported required extensions plainly; the crate only says "Unsupported".
+            if let Ok(raw) = gltf::Gltf::from_slice_without_validation(bytes) {
+                if let Some(ext) = raw.extensions_required().find(|x| !SUPPORTED_REQUIRED.contains(x)) {
+                    return SceneError::Unsupported {
+                        file: file.into(),
+                        reason: format!("the file requires extension {ext}, which hemirad does not support"),
+                    };
+                }
+            }
+            SceneError::Validation {
+                file: file.into(),
+                errors: errors.iter().map(|(path, err)| format!("{path}: {err}")).collect(),
+            }
+        }
+        other => SceneError::Parse { file: file.into(), reason: other.to_string() },
+    }
+}
+
+fn local_matrix(node: &gltf::Node, file: &str, named: &Named) -> Result<DMat4, SceneError> {
+    let m = match node.transform() {
+        gltf::scene::Transform::Matrix { matrix } => DMat4::from_cols_array_2d(&matrix.map(|c| c.map(f64::from))),
+        gltf::scene::Transform::Decomposed { translation, rotation, scale } => {
+            let q = DQuat::from_array(rotation.map(f64::from));
+            let q = if q.length_squared() > 0.0 { q.normalize() } else { DQuat::IDENTITY };
+            DMat4::from_scale_rotation_translation(
+                DVec3::from_array(scale.map(f64::from)),
+                q,
+                DVec3::from_array(translation.map(f64::from)),
+            )
+        }
+    };
+    if !m.is_finite() {
+        return Err(SceneError::Node {
+            file: file.into(),
+            node: named.to_string(),
+            reason: "its transform has non-finite values".into(),
+        });
+    }
+    Ok(m)
+}
+
+#[derive(Default)]
+struct Ignored {
+    punctual_lights: usize,
+    skins: usize,
+    animations: bool,
+    morph_targets: usize,
+    skipped_points_lines: usize,
+    textured_materials: Vec<String>,
+    orthographic_yfov_bad: usize,
+}
+
+struct Importer<'a> {
+    file: &'a str,
+    limits: &'a ImportLimits,
+    buffers: Vec<Option<Vec<u8>>>,
+    blob: Option<&'a [u8]>,
+    resolver: &'a dyn Resolve,
+    scene: Scene,
+    /// glTF material index (None = default) → scene material index.
+    material_map: HashMap<Option<usize>, usize>,
+    material_warnings: Vec<String>,
+    dropped_normals: usize,
+    ignored: Ignored,
+}
+
+/// What an accessor must hold to be read as a given attribute.
+#[derive(Clone, Copy)]
+enum Expect {
+    Vec3F32,
+    Index,
+}
+
+impl<'a> Importer<'a> {
+    fn err_buffer(&self, buffer: &gltf::Buffer, reason: String) -> SceneError {
+        SceneError::Buffer { file: self.file.into(), buffer: buffer_label(buffer), reason }
+    }
+
+    /// Makes sure buffer `i` is resolved and long enough; returns nothing, fills the cache.
+    fn load_buffer(&mut self, buffer: &gltf::Buffer) -> Result<(), SceneError> {
+        let i = buffer.index();
+        if self.buffers[i].is_some() {
+            return Ok(());
+        }
+        let declared = buffer.length() as u64;
+        if declared > self.limits.max_file_bytes {
+            return Err(SceneError::TooLarge {
+                file: self.file.into(),
+                what: format!("buffer {}'s byteLength", buffer_label(buffer)),
+                actual: declared,
+                limit: self.limits.max_file_bytes,
+            });
+        }
+        let data = match buffer.source() {
+            gltf::buffer::Source::Bin => match self.blob {
+                Some(b) => b.to_vec(),
+                None => return Err(self.err_buffer(buffer, "refers to the GLB binary chunk, which is missing".into())),
+            },
+            gltf::buffer::Source::Uri(u) => {
+                let target = uri::parse(u, self.limits.max_file_bytes).map_err(|reason| SceneError::Uri {
+                    file: self.file.into(),
+                    what: format!("buffer {}", buffer_label(buffer)),
+                    uri: u.into(),
+                    reason,
+                })?;
+                match target {
+                    Target::Data(d) => d,
+                    Target::Relative(p) => {
+                        self.resolver.fetch(&p, self.limits.max_file_bytes).map_err(|reason| SceneError::Uri {
+                            file: self.file.into(),
+                            what: format!("buffer {}", buffer_label(buffer)),
+                            uri: u.into(),
+                            reason,
+                        })?
+                    }
+                }
+            }
+        };
+        if (data.len() as u64) < declared {
+            return Err(self.err_buffer(
+                buffer,
+                format!("holds {} bytes but declares byteLength {declared} (truncated?)", data.len()),
+            ));
+        }
+        self.buffers[i] = Some(data);
+        Ok(())
+    }
+
+    /// Resolves every buffer an accessor reads (its view and any sparse views).
+    fn load_accessor_buffers(&mut self, a: &gltf::Accessor) -> Result<(), SceneError> {
+        if let Some(v) = a.view() {
+            self.load_buffer(&v.buffer())?;
+        }
+        if let Some(s) = a.sparse() {
+            self.load_buffer(&s.indices().view().buffer())?;
+            self.load_buffer(&s.values().view().buffer())?;
+        }
+        Ok(())
+    }
+
+    /// Bounds-checks one buffer view range against its (already loaded) buffer.
+    fn check_view(&self, view: &gltf::buffer::View, needed_end: usize, what: &str) -> Result<(), String> {
+        let buffer = view.buffer();
+        let data_len = self.buffers[buffer.index()].as_ref().map_or(0, Vec::len);
+        let view_end = view.offset().checked_add(view.length()).ok_or("bufferView range overflows")?;
+        if view_end > data_len {
+            return Err(format!(
+                "bufferView {} ends at byte {view_end}, past the end of its buffer ({data_len} bytes)",
+                view.index()
+            ));
+        }
+        if needed_end > view.length() {
+            return Err(format!(
+                "{what} needs {needed_end} bytes of bufferView {}, which has {}",
+                view.index(),
+                view.length()
+            ));
+        }
+        Ok(())
+    }
+
+    /// Checks that an accessor can be read as `expect` without the reader running off its buffer.
+    fn check_accessor(&self, a: &gltf::Accessor, expect: Expect) -> Result<(), String> {
+        let type_ok = match expect {
+            Expect::Vec3F32 => a.data_type() == DataType::F32 && a.dimensions() == Dimensions::Vec3,
+            Expect::Index => {
+                matches!(a.data_type(), DataType::U8 | DataType::U16 | DataType::U32)
+                    && a.dimensions() == Dimensions::Scalar
+            }
+        };
+        if !type_ok {
+            return Err(format!("has type {:?} {:?}, which this attribute cannot use", a.dimensions(), a.data_type()));
+        }
+        let count = a.count();
+        if count == 0 {
+            return Err("is empty (count 0)".into());
+        }
+        let elem = a.size();
+        let extent = |offset: usize, stride: usize, n: usize| -> Option<usize> {
+            stride.checked_mul(n - 1)?.checked_add(elem)?.checked_add(offset)
+        };
+        match a.view() {
+            Some(view) => {
+                let stride = view.stride().unwrap_or(elem);
+                if stride < elem {
+                    return Err(format!(
+                        "bufferView {} has byteStride {stride}, smaller than one element ({elem} bytes)",
+                        view.index()
+                    ));
+                }
+                let end = extent(a.offset(), stride, count).ok_or("byte range overflows")?;
+                self.check_view(&view, end, "the accessor")?;
+            }
+            None if a.sparse().is_none() => {
+                return Err("has no bufferView and no sparse values (all zeros), which hemirad cannot use here".into());
+            }
+            None => {}
+        }
+        if let Some(sparse) = a.sparse() {
+            let n = sparse.count();
+            if n == 0 || n > count {
+                return Err(format!("has {n} sparse values for {count} elements"));
+            }
+            let idx = sparse.indices();
+            let isz = idx.index_type().size();
+            let iview = idx.view();
+            let iend = isz.checked_mul(n).and_then(|b| b.checked_add(idx.offset())).ok_or("sparse range overflows")?;
+            self.check_view(&iview, iend, "the sparse indices")?;
+            let vals = sparse.values();
+            let vview = vals.view();
+            let vend =
+                elem.checked_mul(n).and_then(|b| b.checked_add(vals.offset())).ok_or("sparse range overflows")?;
+            self.check_view(&vview, vend, "the sparse values")?;
+        }
+        Ok(())
+    }
+
+    fn material(&mut self, m: &gltf::Material) -> Result<usize, SceneError> {
+        if let Some(&i) = self.material_map.get(&m.index()) {
+            return Ok(i);
+        }
+        let mat = match m.index() {
+            None => Material::gltf_default(),
+            Some(index) => {
+                let named = Named { index, name: m.name().map(str::to_owned) };
+                let pbr = m.pbr_metallic_roughness();
+                let base = pbr.base_color_factor();
+                let raw = Rgb::from_f32([base[0], base[1], base[2]]);
+                if !raw.is_finite() {
+                    return Err(SceneError::Invalid(format!(
+                        "{}: material {named}: baseColorFactor is not finite",
+                        self.file
+                    )));
+                }
+                let reflectance = raw.clamp(0.0, MAX_REFLECTANCE);
+                if raw.max_channel() > MAX_REFLECTANCE || raw.min_channel() < 0.0 {
+                    self.material_warnings.push(format!(
+                        "material {named}: baseColorFactor {:?} clamped to [0, {MAX_REFLECTANCE}] (a reflectance of 1 absorbs nothing and never converges in a closed room)",
+                        raw.to_f32()
+                    ));
+                }
+                let strength = f64::from(m.emissive_strength().unwrap_or(1.0));
+                let emission = Rgb::from_f32(m.emissive_factor()) * strength;
+                if !emission.is_finite() || emission.min_channel() < 0.0 {
+                    return Err(SceneError::Invalid(format!(
+                        "{}: material {named}: emission {:?} must be finite and non-negative",
+                        self.file,
+                        emission.to_f32()
+                    )));
+                }
+                if pbr.base_color_texture().is_some() || m.emissive_texture().is_some() {
+                    self.ignored.textured_materials.push(named.to_string());
+                }
+                Material {
+                    source: Some(named),
+                    reflectance,
+                    emission: Radiance(emission),
+                    double_sided: m.double_sided(),
+                }
+            }
+        };
+        let i = self.scene.add_material(mat);
+        self.material_map.insert(m.index(), i);
+        Ok(i)
+    }
+
+    fn mesh(&mut self, node: &Named, mesh: &gltf::Mesh, world: &DMat4) -> Result<(), SceneError> {
+        let mesh_named = Named { index: mesh.index(), name: mesh.name().map(str::to_owned) };
+        if mesh.weights().is_some_and(|w| w.iter().any(|&x| x != 0.0)) {
+            self.ignored.morph_targets += 1;
+        }
+        // A mirroring transform turns counter-clockwise triangles clockwise (glTF spec §3.7.4).
+        let flip = world.determinant() < 0.0;
+        let normal_matrix = DMat3::from_mat4(*world).inverse().transpose();
+        for prim in mesh.primitives() {
+            let source =
+                SurfaceSource { node: Some(node.clone()), mesh: Some(mesh_named.clone()), primitive: prim.index() };
+            let location = source.to_string();
+            let mode = prim.mode();
+            if matches!(mode, Mode::Points | Mode::Lines | Mode::LineLoop | Mode::LineStrip) {
+                self.ignored.skipped_points_lines += 1;
+                continue;
+            }
+            let Some(pos_acc) = prim.get(&gltf::Semantic::Positions) else {
+                return Err(SceneError::Primitive {
+                    file: self.file.into(),
+                    location,
+                    reason: "has no POSITION attribute".into(),
+                });
+            };
+            let acc_err = |acc: &gltf::Accessor, reason: String| SceneError::Accessor {
+                file: self.file.into(),
+                location: location.clone(),
+                accessor: accessor_label(acc),
+                reason,
+            };
+            self.load_accessor_buffers(&pos_acc)?;
+            self.check_accessor(&pos_acc, Expect::Vec3F32).map_err(|r| acc_err(&pos_acc, r))?;
+            let vertex_count = pos_acc.count();
+            let index_acc = prim.indices();
+            if let Some(ia) = &index_acc {
+                self.load_accessor_buffers(ia)?;
+                self.check_accessor(ia, Expect::Index).map_err(|r| acc_err(ia, r))?;
+            }
+            let corner_count = index_acc.as_ref().map_or(vertex_count, gltf::Accessor::count);
+            let tri_count = match mode {
+                Mode::Triangles => corner_count / 3,
+                _ => corner_count.saturating_sub(2),
+            } as u64;
+            let total = self.scene.stats.triangles as u64 + tri_count;
+            if total > self.limits.max_triangles {
+                return Err(SceneError::TooLarge {
+                    file: self.file.into(),
+                    what: "the number of triangles".into(),
+                    actual: total,
+                    limit: self.limits.max_triangles,
+                });
+            }
+            let normal_acc = prim.get(&gltf::Semantic::Normals);
+            let normals_ok = match &normal_acc {
+                Some(na) if na.count() == vertex_count => match self
+                    .load_accessor_buffers(na)
+                    .map_err(|e| e.to_string())
+                    .and_then(|()| self.check_accessor(na, Expect::Vec3F32))
+                {
+                    Ok(()) => true,
+                    Err(_) => {
+                        self.dropped_normals += 1;
+                        false
+                    }
+                },
+                Some(_) => {
+                    self.dropped_normals += 1;
+                    false
+                }
+                None => false,
+            };
+            let material = self.material(&prim.material())?;
+
+            let buffers = &self.buffers;
+            let reader = prim.reader(|b| buffers.get(b.index()).and_then(|d| d.as_deref()));
+            let positions: Vec<Vec3> = match reader.read_positions() {
+                Some(it) => it.map(|p| world.transform_point3(DVec3::from_array(p.map(f64::from))).as_vec3()).collect(),
+                None => return Err(acc_err(&pos_acc, "cannot be read".into())),
+            };
+            if positions.len() != vertex_count {
+                return Err(acc_err(&pos_acc, format!("yielded {} of {vertex_count} positions", positions.len())));
+            }
+            let normals = if normals_ok {
+                reader.read_normals().map(|it| {
+                    it.map(|n| {
+                        let w = normal_matrix * DVec3::from_array(n.map(f64::from));
+                        w.normalize_or_zero().as_vec3()
+                    })
+                    .collect::<Vec<_>>()
+                })
+            } else {
+                None
+            };
+            let normals = match normals {
+                Some(n) if n.len() == vertex_count && n.iter().all(|v| v.is_finite() && v.length_squared() > 0.5) => {
+                    Some(n)
+                }
+                Some(_) => {
+                    self.dropped_normals += 1;
+                    None
+                }
+                None => None,
+            };
+            let corners: Vec<u32> = match (&index_acc, reader.read_indices()) {
+                (Some(ia), Some(it)) => {
+                    let v: Vec<u32> = it.into_u32().collect();
+                    if v.len() != ia.count() {
+                        return Err(acc_err(ia, format!("yielded {} of {} indices", v.len(), ia.count())));
+                    }
+                    if let Some(&bad) = v.iter().find(|&&i| i as usize >= vertex_count) {
+                        return Err(acc_err(
+                            ia,
+                            format!("holds index {bad}, but the primitive has only {vertex_count} vertices"),
+                        ));
+                    }
+                    v
+                }
+                (Some(ia), None) => return Err(acc_err(ia, "cannot be read".into())),
+                (None, _) => (0..vertex_count as u32).collect(),
+            };
+            let mut triangles = assemble(mode, &corners);
+            if flip {
+                for t in &mut triangles {
+                    t.swap(1, 2);
+                }
+            }
+            self.scene.stats.triangles += triangles.len();
+            self.scene.surfaces.push(Surface { source, material, positions, normals, triangles });
+        }
+        Ok(())
+    }
+
+    fn camera(&mut self, node: &Named, cam: &gltf::Camera, world: &DMat4) -> Result<(), SceneError> {
+        if self.scene.cameras.len() >= self.limits.max_cameras {
+            return Err(SceneError::TooLarge {
+                file: self.file.into(),
+                what: "the number of cameras".into(),
+                actual: self.scene.cameras.len() as u64 + 1,
+                limit: self.limits.max_cameras as u64,
+            });
+        }
+        let source = Named { index: cam.index(), name: cam.name().map(str::to_owned) };
+        let eye = world.transform_point3(DVec3::ZERO);
+        let forward = world.transform_vector3(DVec3::NEG_Z).normalize_or_zero();
+        let up_raw = world.transform_vector3(DVec3::Y);
+        let up = (up_raw - forward * up_raw.dot(forward)).normalize_or_zero();
+        let projection = match cam.projection() {
+            gltf::camera::Projection::Perspective(p) => {
+                Projection::Perspective { yfov: p.yfov(), aspect: p.aspect_ratio(), znear: p.znear() }
+            }
+            gltf::camera::Projection::Orthographic(o) => {
+                Projection::Orthographic { xmag: o.xmag().abs(), ymag: o.ymag().abs(), znear: o.znear() }
+            }
+        };
+        let valid = match projection {
+            Projection::Perspective { yfov, aspect, znear } => {
+                yfov.is_finite()
+                    && yfov > 0.0
+                    && yfov < std::f32::consts::PI
+                    && aspect.is_none_or(|a| a.is_finite() && a > 0.0)
+                    && znear.is_finite()
+                    && znear > 0.0
+            }
+            Projection::Orthographic { xmag, ymag, znear } => {
+                xmag.is_finite() && ymag.is_finite() && xmag > 0.0 && ymag > 0.0 && znear.is_finite()
+            }
+        };
+        if !valid || forward == DVec3::ZERO || up == DVec3::ZERO || !eye.is_finite() {
+            self.ignored.orthographic_yfov_bad += 1;
+            return Ok(());
+        }
+        self.scene.cameras.push(Camera {
+            source: Some(source),
+            node: Some(node.clone()),
+            eye: eye.as_vec3(),
+            forward: forward.as_vec3(),
+            up: up.as_vec3(),
+            projection,
+        });
+        Ok(())
+    }
+
+    fn finish(mut self) -> Result<Scene, SceneError> {
+        let ig = &self.ignored;
+        let w = &mut self.scene.warnings;
+        w.append(&mut self.material_warnings);
+        if ig.skipped_points_lines > 0 {
+            w.push(format!("skipped {} point or line primitive(s): radiosity needs surfaces", ig.skipped_points_lines));
+        }
+        if self.dropped_normals > 0 {
+            w.push(format!(
+                "{} primitive(s) have unusable NORMAL data (wrong type or count, or zero/non-finite vectors); geometric normals used",
+                self.dropped_normals
+            ));
+        }
+        if ig.punctual_lights > 0 {
+            w.push(format!("{} KHR_lights_punctual light(s) ignored: only emissive surfaces emit", ig.punctual_lights));
+        }
+        if ig.skins > 0 || ig.animations || ig.morph_targets > 0 {
+            w.push("skins, morph targets and animations are ignored: the bind pose is rendered".into());
+        }
+        if !ig.textured_materials.is_empty() {
+            w.push(format!(
+                "textures are not applied (factors only) for material(s) {}",
+                ig.textured_materials.join(", ")
+            ));
+        }
+        if ig.orthographic_yfov_bad > 0 {
+            w.push(format!("{} camera(s) with invalid parameters skipped", ig.orthographic_yfov_bad));
+        }
+        self.scene.stats =
+            SceneStats { triangles: self.scene.stats.triangles, skipped_primitives: ig.skipped_points_lines };
+        Ok(self.scene)
+    }
+}
+
+/// Turns a primitive's corner list into triangles (glTF 2.0 spec §3.7.2.1).
+fn assemble(mode: Mode, c: &[u32]) -> Vec<[u32; 3]> {
+    match mode {
+        Mode::Triangles => c.chunks_exact(3).map(|t| [t[0], t[1], t[2]]).collect(),
+        // p_i = {v_i, v_{i+(1+i%2)}, v_{i+(2−i%2)}}: every other triangle swaps to keep the winding.
+        Mode::TriangleStrip => (0..c.len().saturating_sub(2))
+            .map(|i| if i % 2 == 0 { [c[i], c[i + 1], c[i + 2]] } else { [c[i], c[i + 2], c[i + 1]] })
+            .collect(),
+        // p_i = {v_{i+1}, v_{i+2}, v_0}.
+        Mode::TriangleFan => (0..c.len().saturating_sub(2)).map(|i| [c[i + 1], c[i + 2], c[0]]).collect(),
+        Mode::Points | Mode::Lines | Mode::LineLoop | Mode::LineStrip => Vec::new(),
+    }
+}
+
+fn buffer_label(b: &gltf::Buffer) -> String {
+    Named { index: b.index(), name: b.name().map(str::to_owned) }.to_string()
+}
+
+fn accessor_label(a: &gltf::Accessor) -> String {
+    Named { index: a.index(), name: a.name().map(str::to_owned) }.to_string()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn strips_and_fans_keep_winding() {
+        assert_eq!(assemble(Mode::TriangleStrip, &[0, 1, 2, 3]), vec![[0, 1, 2], [1, 3, 2]]);
+        assert_eq!(assemble(Mode::TriangleFan, &[0, 1, 2, 3]), vec![[1, 2, 0], [2, 3, 0]]);
+        assert_eq!(assemble(Mode::Triangles, &[0, 1, 2, 3]), vec![[0, 1, 2]]);
+        assert!(assemble(Mode::TriangleStrip, &[0, 1]).is_empty());
+    }
+}

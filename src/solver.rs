@@ -1,0 +1,386 @@
+//! Progressive refinement radiosity (Cohen, Chen, Wallace & Greenberg 1988), in power form.
+//!
+//! Every element starts with its emission as unshot radiosity. Each shot picks the element with the
+//! most unshot **power** `ΔΦ_i = ΔB_i A_i` (channel sum), renders one hemicube at it to get the row
+//! `F_ij`, and gives each receiver `ΔΦ_j = ρ_j ΔΦ_i F_ij`, added to both its radiosity
+//! (`B_j += ΔΦ_j / A_j`) and its unshot power. This is the seed's update `ΔB_j = ρ_j ΔB_i F_ij A_i/A_j`
+//! (reciprocity `F_ji = F_ij A_i / A_j`) multiplied through by `A_j`, which never divides by a tiny
+//! area to form a factor: since the exact hemicube row sums to at most 1, no shot can hand out more
+//! power than it shoots — energy is never created, whatever the aliasing.
+//!
+//! Only one row of `F` exists at a time (O(N) memory). Energy is accumulated in f64. The loop stops
+//! when the unshot power falls below `threshold` × the emitted power, at a shot limit, at a time
+//! limit, or when cancelled, and says which. Results depend only on the inputs: the shooter is the
+//! first maximum in element order and every sum runs in a fixed order.
+//!
+//! The ambient term (Cohen et al. 1988, §2.2 of RADIOSITY.md) makes unconverged states displayable:
+//! the unshot power is assumed spread evenly and bounced with the area-mean reflectance. For open
+//! scenes it uses the measured fraction `f` of shot power that landed on elements, so that
+//! `H_amb = f U / A / (1 − f ρ̄)` instead of assuming a closed room.
+
+use crate::color::Rgb;
+use crate::hemicube::{Coverage, Hemicube, Interrupted, OCCLUDER};
+use crate::mesh::{Mesh, NO_ELEMENT};
+use glam::{DVec3, Vec3};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+/// The eye is lifted off the shooter by this fraction of the shooter's size (√area), so coplanar
+/// neighbours fall below its tangent plane instead of z-fighting on the horizon (RADIOSITY.md §1.3).
+const EYE_LIFT: f64 = 1e-4;
+/// Geometry nearer than this fraction of the shooter's size along a face's axis is clipped; it must
+/// be far below any element size so contacts do not leak (RADIOSITY.md §1.3).
+const NEAR_FRACTION: f64 = 1e-3;
+
+/// Default stopping threshold: unshot power below 0.1 % of the emitted power.
+pub const DEFAULT_THRESHOLD: f64 = 1e-3;
+/// Default hemicube resolution (pixels along the top face's edge).
+pub const DEFAULT_HEMICUBE: usize = 128;
+
+/// How to solve.
+#[derive(Clone, Debug)]
+pub struct SolverSettings {
+    /// Hemicube resolution R (even, ≥ 2).
+    pub hemicube: usize,
+    /// Stop when unshot power / emitted power falls below this.
+    pub threshold: f64,
+    pub max_shots: Option<u64>,
+    pub time_limit: Option<Duration>,
+}
+
+impl Default for SolverSettings {
+    fn default() -> Self {
+        SolverSettings { hemicube: DEFAULT_HEMICUBE, threshold: DEFAULT_THRESHOLD, max_shots: None, time_limit: None }
+    }
+}
+
+/// Why the loop ended.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum StopReason {
+    Converged,
+    MaxShots,
+    TimeLimit,
+    Cancelled,
+}
+
+impl StopReason {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            StopReason::Converged => "converged",
+            StopReason::MaxShots => "max_shots",
+            StopReason::TimeLimit => "time_limit",
+            StopReason::Cancelled => "cancelled",
+        }
+    }
+}
+
+/// A cheap, cloneable cancellation flag (an atomic), checked between shots and inside long shots.
+#[derive(Clone, Debug, Default)]
+pub struct CancelToken(Arc<AtomicBool>);
+
+impl CancelToken {
+    pub fn new() -> Self {
+        CancelToken::default()
+    }
+    pub fn cancel(&self) {
+        self.0.store(true, Ordering::Relaxed);
+    }
+    pub fn is_cancelled(&self) -> bool {
+        self.0.load(Ordering::Relaxed)
+    }
+}
+
+/// Where the power went so far, W per channel. Invariant (checked in tests):
+/// `emitted = absorbed + escaped + unshot` to rounding.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct Energy {
+    /// Σ E_i A_i.
+    pub emitted: Rgb,
+    /// Total power shot.
+    pub shot: Rgb,
+    /// Reflected on into receivers' unshot power.
+    pub reflected: Rgb,
+    /// Landed and absorbed (1 − ρ of what elements received, plus all that hit non-radiating backs).
+    pub absorbed: Rgb,
+    /// Left the scene.
+    pub escaped: Rgb,
+    /// Still unshot.
+    pub unshot: Rgb,
+}
+
+/// Progress after a shot.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Progress {
+    pub shots: u64,
+    /// Unshot / emitted power (channel sums); 0 when nothing emits.
+    pub unshot_fraction: f64,
+    pub elapsed: Duration,
+    pub elements: usize,
+}
+
+/// Watches a solve. Called after every shot with the solver in a consistent state.
+pub trait Observer {
+    fn on_shot(&mut self, _solver: &Solver<'_>) {}
+}
+
+/// An observer that does nothing.
+pub struct Quiet;
+impl Observer for Quiet {}
+
+/// A solver over one mesh. Hold it to step, observe and snapshot; the mesh is not changed.
+pub struct Solver<'m> {
+    mesh: &'m Mesh,
+    settings: SolverSettings,
+    hemicube: Hemicube,
+    /// Radiosity B_j, W/m².
+    radiosity: Vec<Rgb>,
+    /// Unshot power ΔΦ_j, W.
+    unshot: Vec<Rgb>,
+    /// Scratch: one row of F, zero outside `touched`.
+    row: Vec<f64>,
+    touched: Vec<u32>,
+    local: Vec<Vec3>,
+    tris: Vec<[u32; 3]>,
+    ids: Vec<u32>,
+    shots: u64,
+    energy: Energy,
+    /// Σ shot power that landed on elements, and Σ shot power (channel sums), for the ambient term.
+    landed_scalar: f64,
+    shot_scalar: f64,
+    emitted_scalar: f64,
+    total_area: f64,
+    mean_reflectance: Rgb,
+    elapsed: Duration,
+    /// Largest single-shot Σ_j F_ij seen, for reports (must stay ≤ 1).
+    max_row_sum: f64,
+}
+
+/// What a finished (or stopped) solve leaves.
+#[derive(Clone, Debug)]
+pub struct Solution {
+    pub radiosity: Vec<Rgb>,
+    pub unshot: Vec<Rgb>,
+    pub progress: Progress,
+    pub stop: StopReason,
+    pub energy: Energy,
+    /// Irradiance added by the ambient term for display, W/m².
+    pub ambient: Rgb,
+}
+
+impl<'m> Solver<'m> {
+    /// Sets up the solve: B = ΔB = E. `settings.hemicube` must be even and ≥ 2.
+    pub fn new(mesh: &'m Mesh, settings: SolverSettings) -> Self {
+        let n = mesh.elements.len();
+        let radiosity: Vec<Rgb> = mesh.elements.iter().map(|e| e.emission).collect();
+        let unshot: Vec<Rgb> = mesh.elements.iter().map(|e| e.emission * e.area).collect();
+        let emitted = unshot.iter().fold(Rgb::ZERO, |a, &b| a + b);
+        let total_area = mesh.element_area();
+        let mean_reflectance = if total_area > 0.0 {
+            mesh.elements.iter().fold(Rgb::ZERO, |a, e| a + e.reflectance * e.area) / total_area
+        } else {
+            Rgb::ZERO
+        };
+        Solver {
+            mesh,
+            hemicube: Hemicube::new(settings.hemicube),
+            settings,
+            radiosity,
+            unshot,
+            row: vec![0.0; n],
+            touched: Vec::new(),
+            local: vec![Vec3::ZERO; mesh.positions.len()],
+            tris: mesh.faces.iter().map(|f| f.v).collect(),
+            ids: vec![0; mesh.faces.len()],
+            shots: 0,
+            energy: Energy { emitted, unshot: emitted, ..Energy::default() },
+            landed_scalar: 0.0,
+            shot_scalar: 0.0,
+            emitted_scalar: emitted.sum(),
+            total_area,
+            mean_reflectance,
+            elapsed: Duration::ZERO,
+            max_row_sum: 0.0,
+        }
+    }
+
+    pub fn mesh(&self) -> &'m Mesh {
+        self.mesh
+    }
+
+    pub fn settings(&self) -> &SolverSettings {
+        &self.settings
+    }
+
+    /// Current radiosity per element, W/m² (without the ambient term).
+    pub fn radiosity(&self) -> &[Rgb] {
+        &self.radiosity
+    }
+
+    pub fn energy(&self) -> Energy {
+        self.energy
+    }
+
+    pub fn max_row_sum(&self) -> f64 {
+        self.max_row_sum
+    }
+
+    pub fn progress(&self) -> Progress {
+        Progress {
+            shots: self.shots,
+            unshot_fraction: self.unshot_fraction(),
+            elapsed: self.elapsed,
+            elements: self.radiosity.len(),
+        }
+    }
+
+    fn unshot_fraction(&self) -> f64 {
+        if self.emitted_scalar > 0.0 {
+            (self.energy.unshot.sum() / self.emitted_scalar).max(0.0)
+        } else {
+            0.0
+        }
+    }
+
+    /// Irradiance the ambient term adds, W/m² per channel.
+    pub fn ambient(&self) -> Rgb {
+        if self.total_area <= 0.0 {
+            return Rgb::ZERO;
+        }
+        // Fraction of shot power that lands on elements; before any shot assume a closed scene.
+        let f = if self.shot_scalar > 0.0 { (self.landed_scalar / self.shot_scalar).clamp(0.0, 1.0) } else { 1.0 };
+        let bounce = self.mean_reflectance.map(|r| 1.0 / (1.0 - f * r));
+        self.energy.unshot * bounce * (f / self.total_area)
+    }
+
+    /// Radiosity for display: `B_j + ρ_j H_amb` (the stored B is not changed).
+    pub fn display_radiosity(&self) -> Vec<Rgb> {
+        let amb = self.ambient();
+        self.radiosity.iter().zip(&self.mesh.elements).map(|(&b, e)| b + e.reflectance * amb).collect()
+    }
+
+    /// The element to shoot next (first maximum of unshot power), with the total unshot scalar.
+    fn pick_shooter(&self) -> Option<usize> {
+        let mut best = None;
+        let mut best_power = 0.0;
+        for (i, u) in self.unshot.iter().enumerate() {
+            let p = u.sum();
+            if p > best_power {
+                best_power = p;
+                best = Some(i);
+            }
+        }
+        best
+    }
+
+    /// Runs until a stop condition. `observer` sees every shot.
+    pub fn run(&mut self, cancel: &CancelToken, observer: &mut dyn Observer) -> StopReason {
+        let start = Instant::now() - self.elapsed;
+        let deadline = self.settings.time_limit.map(|t| start + t);
+        let past_deadline = || deadline.is_some_and(|d| Instant::now() >= d);
+        loop {
+            self.elapsed = start.elapsed();
+            if cancel.is_cancelled() {
+                return StopReason::Cancelled;
+            }
+            if self.unshot_fraction() <= self.settings.threshold || self.emitted_scalar <= 0.0 {
+                return StopReason::Converged;
+            }
+            if self.settings.max_shots.is_some_and(|m| self.shots >= m) {
+                return StopReason::MaxShots;
+            }
+            if past_deadline() {
+                return StopReason::TimeLimit;
+            }
+            let Some(i) = self.pick_shooter() else {
+                return StopReason::Converged;
+            };
+            let interrupted = || cancel.is_cancelled() || past_deadline();
+            if self.shoot(i, &interrupted).is_err() {
+                self.elapsed = start.elapsed();
+                return if cancel.is_cancelled() { StopReason::Cancelled } else { StopReason::TimeLimit };
+            }
+            self.elapsed = start.elapsed();
+            observer.on_shot(self);
+        }
+    }
+
+    /// Renders the hemicube at element `i` into the scratch row (`row`, `touched`).
+    fn compute_row(&mut self, i: usize, interrupted: &dyn Fn() -> bool) -> Result<Coverage, Interrupted> {
+        let mesh = self.mesh;
+        let el = &mesh.elements[i];
+        let size = el.area.sqrt();
+        let eye = el.centroid + el.normal * (EYE_LIFT * size);
+        let (tx, ty) = el.normal.any_orthonormal_pair();
+        for (l, p) in self.local.iter_mut().zip(&mesh.positions) {
+            let d: DVec3 = *p - eye;
+            *l = Vec3::new(d.dot(tx) as f32, d.dot(ty) as f32, d.dot(el.normal) as f32);
+        }
+        for (id, f) in self.ids.iter_mut().zip(&mesh.faces) {
+            let e = mesh.element_facing(f, eye);
+            *id = if e == NO_ELEMENT { OCCLUDER } else { e };
+        }
+        let near = (NEAR_FRACTION * size) as f32;
+        self.hemicube.render(&self.local, &self.tris, &self.ids, near, interrupted)?;
+        Ok(self.hemicube.accumulate(&mut self.row, &mut self.touched))
+    }
+
+    /// The form factors `F_ij` from element `i` to every element it sees (one hemicube), without
+    /// changing the solve. For tests and reference comparisons.
+    pub fn form_factors(&mut self, i: usize) -> (Vec<(usize, f64)>, Coverage) {
+        // Never interrupted, so never an error.
+        let cov = self.compute_row(i, &|| false).unwrap_or_default();
+        let mut out: Vec<(usize, f64)> =
+            self.touched.iter().map(|&j| (j as usize, std::mem::take(&mut self.row[j as usize]))).collect();
+        self.touched.clear();
+        out.sort_unstable_by_key(|e| e.0);
+        (out, cov)
+    }
+
+    /// One shot from element `i`. On interruption nothing is changed.
+    pub fn shoot(&mut self, i: usize, interrupted: &dyn Fn() -> bool) -> Result<Coverage, Interrupted> {
+        let cov = self.compute_row(i, interrupted)?;
+        let mesh = self.mesh;
+        let shot = self.unshot[i];
+        self.unshot[i] = Rgb::ZERO;
+        let mut reflected = Rgb::ZERO;
+        for &j in &self.touched {
+            let j = j as usize;
+            let f = std::mem::take(&mut self.row[j]);
+            let recv = &mesh.elements[j];
+            let gained = recv.reflectance * shot * f;
+            self.radiosity[j] += gained / recv.area;
+            self.unshot[j] += gained;
+            reflected += gained;
+        }
+        self.touched.clear();
+
+        let landed = shot * cov.elements;
+        self.energy.shot += shot;
+        self.energy.reflected += reflected;
+        self.energy.escaped += shot * cov.escaped;
+        self.energy.absorbed += landed - reflected + shot * cov.occluders;
+        self.energy.unshot = self.energy.unshot - shot + reflected;
+        self.landed_scalar += landed.sum();
+        self.shot_scalar += shot.sum();
+        self.max_row_sum = self.max_row_sum.max(cov.elements);
+        self.shots += 1;
+        Ok(cov)
+    }
+
+    /// Recomputes the unshot total exactly (it is kept incrementally).
+    pub fn unshot_total(&self) -> Rgb {
+        self.unshot.iter().fold(Rgb::ZERO, |a, &b| a + b)
+    }
+
+    pub fn solution(&self, stop: StopReason) -> Solution {
+        Solution {
+            radiosity: self.radiosity.clone(),
+            unshot: self.unshot.clone(),
+            progress: self.progress(),
+            stop,
+            energy: self.energy,
+            ambient: self.ambient(),
+        }
+    }
+}

@@ -1,0 +1,94 @@
+//! The `hemirad` binary, run for real.
+
+use std::process::Command;
+
+fn hemirad() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_hemirad"))
+}
+
+#[test]
+fn render_writes_png_exr_and_report_for_the_built_in_scene() {
+    let dir = tempfile::tempdir().unwrap();
+    let (png, exr, report) = (dir.path().join("c.png"), dir.path().join("c.exr"), dir.path().join("r.json"));
+    let out = hemirad()
+        .args([
+            "render",
+            "--elements",
+            "600",
+            "--hemicube",
+            "32",
+            "--width",
+            "40",
+            "--height",
+            "30",
+            "--threshold",
+            "0.05",
+        ])
+        .arg("-o")
+        .arg(&png)
+        .arg("-o")
+        .arg(&exr)
+        .arg("--report")
+        .arg(&report)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let img = image::open(&png).unwrap();
+    assert_eq!((img.width(), img.height()), (40, 30));
+    let lin = hemirad::output::decode_exr(&std::fs::read(&exr).unwrap()).unwrap();
+    assert_eq!((lin.width, lin.height), (40, 30));
+    let r: serde_json::Value = serde_json::from_slice(&std::fs::read(&report).unwrap()).unwrap();
+    for key in ["elements", "shots", "unshot_fraction", "stop_reason", "timings", "warnings", "surfaces"] {
+        assert!(r.get(key).is_some(), "report lacks {key}: {r}");
+    }
+    assert_eq!(r["stop_reason"], "converged");
+    assert!(r["unshot_fraction"].as_f64().unwrap() <= 0.05);
+    let surfaces = r["surfaces"].as_array().unwrap();
+    assert_eq!(surfaces.len(), 8);
+    let light = surfaces.iter().find(|s| s["node"]["name"] == "light").unwrap();
+    assert_eq!(light["material"]["name"], "light");
+    assert!((light["area"].as_f64().unwrap() - 0.01365).abs() < 1e-6);
+    // The light's radiance is its emission plus a little reflected light.
+    let l = light["radiance"][0].as_f64().unwrap();
+    assert!(l > 18.387 && l < 19.0, "{l}");
+    for k in ["import", "mesh", "solve", "render", "encode"] {
+        assert!(r["timings"][k].as_f64().unwrap() >= 0.0);
+    }
+}
+
+#[test]
+fn same_settings_give_the_same_bytes() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = |name: &str| {
+        let p = dir.path().join(name);
+        let st = hemirad()
+            .args(["render", "-q", "--elements", "500", "--hemicube", "32", "--width", "32", "--max-shots", "300"])
+            .arg("-o")
+            .arg(&p)
+            .status()
+            .unwrap();
+        assert!(st.success());
+        std::fs::read(p).unwrap()
+    };
+    assert_eq!(run("a.exr"), run("b.exr"));
+}
+
+#[test]
+fn bad_arguments_fail_with_a_message() {
+    let cases: &[(&[&str], &str)] = &[
+        (&["render", "--hemicube", "33"], "even"),
+        (&["render", "--threshold", "2"], "threshold"),
+        (&["render", "-o", "out.jpg"], ".png or .exr"),
+        (&["render", "/nonexistent/scene.gltf"], "/nonexistent/scene.gltf"),
+        (&["render", "--exposure", "bright"], "exposure"),
+        (&["render", "--camera", "3"], "no camera 3"),
+    ];
+    let dir = tempfile::tempdir().unwrap();
+    for (args, needle) in cases {
+        let out = hemirad().current_dir(dir.path()).args(*args).output().unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success(), "{args:?} succeeded");
+        assert!(err.contains(needle), "{args:?}: {err}");
+        assert!(!err.contains("panicked"), "{args:?}: {err}");
+    }
+}

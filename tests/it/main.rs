@@ -1,0 +1,8 @@
+//! Integration tests: one binary, a module per subject.
+
+mod analytic;
+mod cli;
+mod closed;
+mod common;
+mod hard;
+mod import;
