@@ -16,7 +16,7 @@
 //! neighbours fall just below the tangent plane and are clipped rather than z-fighting.
 
 use crate::analytic::point_to_polygon;
-use crate::raster::{self, Classify, ClipVertex, Plane, Polygon, ScreenVertex, Viewport};
+use crate::raster::{self, Classify, ClipVertex, FixedVertex, Plane, Polygon, Viewport};
 use glam::{DVec3, Vec3};
 
 /// Item-buffer value of a pixel that sees nothing (the direction escapes the scene).
@@ -148,19 +148,21 @@ pub struct Coverage {
 /// One face's item and depth buffers.
 #[derive(Clone, Debug)]
 struct FaceBuffer {
+    face: FaceKind,
+    /// Index of the face in [`FACES`] (the vertex face code).
+    code: u8,
     item: Vec<u32>,
     /// Depth key `1/w`: larger is nearer; 0 is "infinitely far".
     depth: Vec<f32>,
 }
 
-/// Reusable hemicube rasteriser: no allocation per shot.
+/// The faces one thread renders, with its own share of the form-factor row.
 #[derive(Clone, Debug)]
-pub struct Hemicube {
-    pub delta: DeltaFormFactors,
+struct FaceGroup {
     buffers: Vec<FaceBuffer>,
-    /// Per-shot scratch: each vertex's face code and projection.
-    vertex_face: Vec<u8>,
-    vertex_screen: Vec<ScreenVertex>,
+    /// Σ ΔF per element for this group's faces, then one slot for "nothing seen" and one for
+    /// "a non-radiating back seen" (so the per-pixel sum needs no branch); zeroed by `drain`.
+    row: Vec<f64>,
 }
 
 /// Vertex codes beyond the five faces.
@@ -191,9 +193,9 @@ fn vertex_face(p: Vec3, near: f32) -> u8 {
 
 /// Z-buffered item write of one projected triangle.
 #[inline(always)]
-fn draw(buf: &mut FaceBuffer, vp: &Viewport, st: &[ScreenVertex; 3], id: u32) {
+fn draw(buf: &mut FaceBuffer, vp: &Viewport, st: &[FixedVertex; 3], id: u32) {
     let width = vp.width;
-    raster::fill(st, width, 0..vp.height, |fr| {
+    raster::fill_fixed(st, width, 0..vp.height, |fr| {
         let i = fr.y * width + fr.x;
         if fr.z > buf.depth[i] {
             buf.depth[i] = fr.z;
@@ -209,49 +211,151 @@ pub struct Interrupted;
 /// How many triangles are rasterised between checks of the caller's interrupt flag.
 const INTERRUPT_CHECK_EVERY: usize = 4096;
 
+/// What every face group of one shot reads.
+struct Shot<'a> {
+    local: &'a [Vec3],
+    tris: &'a [[u32; 3]],
+    ids: &'a [u32],
+    vertex_face: &'a [u8],
+    vertex_screen: &'a [FixedVertex],
+    top_planes: [Plane; 5],
+    side_planes: [Plane; 5],
+    top_vp: Viewport,
+    side_vp: Viewport,
+    /// Row slot of "nothing seen"; the next one is "a non-radiating back seen".
+    background_slot: u32,
+}
+
+impl FaceGroup {
+    fn owns(&self, code: u8) -> Option<usize> {
+        self.buffers.iter().position(|b| b.code == code)
+    }
+
+    fn render(&mut self, shot: &Shot<'_>, interrupted: &(dyn Fn() -> bool + Sync)) -> Result<(), Interrupted> {
+        let background = shot.background_slot;
+        let occluder = background + 1;
+        for b in &mut self.buffers {
+            b.item.fill(background);
+            b.depth.fill(0.0);
+        }
+        let (vf, vs) = (shot.vertex_face, shot.vertex_screen);
+        for (k, (t, &id)) in shot.tris.iter().zip(shot.ids).enumerate() {
+            if k % INTERRUPT_CHECK_EVERY == INTERRUPT_CHECK_EVERY - 1 && interrupted() {
+                return Err(Interrupted);
+            }
+            if id == BACKGROUND {
+                continue;
+            }
+            let id = if id == OCCLUDER { occluder } else { id };
+            let [i0, i1, i2] = t.map(|i| i as usize);
+            let code = vf[i0];
+            if (code as usize) < FACES.len() && code == vf[i1] && code == vf[i2] {
+                if let Some(b) = self.owns(code) {
+                    let vp = if code == 0 { &shot.top_vp } else { &shot.side_vp };
+                    draw(&mut self.buffers[b], vp, &[vs[i0], vs[i1], vs[i2]], id);
+                }
+                continue;
+            }
+            let p = [shot.local[i0], shot.local[i1], shot.local[i2]];
+            // Entirely on or behind the shooter's tangent plane: invisible from every face.
+            if p[0].z <= 0.0 && p[1].z <= 0.0 && p[2].z <= 0.0 {
+                continue;
+            }
+            for buf in &mut self.buffers {
+                let face = buf.face;
+                let cv = [
+                    ClipVertex { p: face.to_clip(p[0]), bary: [1.0, 0.0, 0.0] },
+                    ClipVertex { p: face.to_clip(p[1]), bary: [0.0, 1.0, 0.0] },
+                    ClipVertex { p: face.to_clip(p[2]), bary: [0.0, 0.0, 1.0] },
+                ];
+                let (planes, vp) =
+                    if face.is_top() { (&shot.top_planes, &shot.top_vp) } else { (&shot.side_planes, &shot.side_vp) };
+                let mut poly = Polygon::triangle(cv);
+                match raster::classify(&cv, planes) {
+                    Classify::Outside => continue,
+                    Classify::Inside => {}
+                    Classify::Straddles(mask) => raster::clip(&mut poly, planes, mask),
+                }
+                raster::for_each_triangle(&poly, vp, |st| draw(buf, vp, &st.map(|v| v.snapped()), id));
+            }
+        }
+        Ok(())
+    }
+
+    /// Sums pixel weights per item into this group's row.
+    fn accumulate(&mut self, delta: &DeltaFormFactors) {
+        for buf in &self.buffers {
+            let w = delta.weights(buf.face);
+            for (&id, &dw) in buf.item.iter().zip(w) {
+                self.row[id as usize] += dw;
+            }
+        }
+    }
+}
+
+/// Reusable hemicube rasteriser: no allocation per shot. The five faces are rendered by two groups
+/// in parallel (top + one side, three sides: about half the work each); their rows are combined in a
+/// fixed order, so results do not depend on thread timing.
+#[derive(Clone, Debug)]
+pub struct Hemicube {
+    pub delta: DeltaFormFactors,
+    /// Σ of all pixel weights (1 to rounding).
+    total: f64,
+    groups: [FaceGroup; 2],
+    /// Per-shot scratch: each vertex's face code and projection.
+    vertex_face: Vec<u8>,
+    vertex_screen: Vec<FixedVertex>,
+}
+
 impl Hemicube {
-    pub fn new(resolution: usize) -> Self {
+    /// A hemicube of `resolution` for scenes of up to `elements` element ids.
+    pub fn new(resolution: usize, elements: usize) -> Self {
         let delta = DeltaFormFactors::new(resolution);
         let r = resolution;
-        let buffers = FACES
-            .iter()
-            .map(|f| {
-                let n = if f.is_top() { r * r } else { r * r / 2 };
-                FaceBuffer { item: vec![BACKGROUND; n], depth: vec![0.0; n] }
-            })
-            .collect();
-        Hemicube { delta, buffers, vertex_face: Vec::new(), vertex_screen: Vec::new() }
+        let group = |faces: &[usize]| FaceGroup {
+            buffers: faces
+                .iter()
+                .map(|&i| {
+                    let f = FACES[i];
+                    let n = if f.is_top() { r * r } else { r * r / 2 };
+                    FaceBuffer { face: f, code: i as u8, item: vec![BACKGROUND; n], depth: vec![0.0; n] }
+                })
+                .collect(),
+            row: vec![0.0; elements + 2],
+        };
+        Hemicube {
+            total: delta.total(),
+            delta,
+            groups: [group(&[0, 1]), group(&[2, 3, 4])],
+            vertex_face: Vec::new(),
+            vertex_screen: Vec::new(),
+        }
     }
 
     pub fn resolution(&self) -> usize {
         self.delta.resolution
     }
 
-    /// Renders the item buffers. `local` holds every vertex in the shooter's frame (eye at the origin,
-    /// normal +z); `tris[k]` is drawn with id `ids[k]` (an element, [`OCCLUDER`], or [`BACKGROUND`] to
-    /// skip). Geometry closer than `near` along a face's axis is clipped. `interrupted` is polled every
-    /// few thousand triangles.
+    /// Renders the item buffers and sums one row of form factors (read it with [`Hemicube::drain`]).
+    /// `local` holds every vertex in the shooter's frame (eye at the origin, normal +z); `tris[k]` is
+    /// drawn with id `ids[k]` (an element, [`OCCLUDER`], or [`BACKGROUND`] to skip). Geometry closer
+    /// than `near` along a face's axis is clipped. `interrupted` is polled every few thousand
+    /// triangles; on interruption the row is left empty.
     pub fn render(
         &mut self,
         local: &[Vec3],
         tris: &[[u32; 3]],
         ids: &[u32],
         near: f32,
-        interrupted: &dyn Fn() -> bool,
-    ) -> Result<(), Interrupted> {
+        interrupted: &(dyn Fn() -> bool + Sync),
+    ) -> Result<Coverage, Interrupted> {
         let r = self.delta.resolution;
-        for b in &mut self.buffers {
-            b.item.fill(BACKGROUND);
-            b.depth.fill(0.0);
-        }
         let common = [
             Plane { c: [-1.0, 0.0, 1.0, 0.0], k: 0.0 },
             Plane { c: [1.0, 0.0, 1.0, 0.0], k: 0.0 },
             Plane { c: [0.0, -1.0, 1.0, 0.0], k: 0.0 },
             Plane { c: [0.0, 0.0, 0.0, 1.0], k: -near },
         ];
-        let top_planes = [common[0], common[1], common[2], common[3], Plane { c: [0.0, 1.0, 1.0, 0.0], k: 0.0 }];
-        let side_planes = [common[0], common[1], common[2], common[3], Plane { c: [0.0, 1.0, 0.0, 0.0], k: 0.0 }];
         let half = r as f32 * 0.5;
         let top_vp = Viewport { sx: half, cx: half, sy: half, cy: half, width: r, height: r, perspective: true };
         let side_vp = Viewport { sx: half, cx: half, sy: half, cy: 0.0, width: r, height: r / 2, perspective: true };
@@ -267,76 +371,56 @@ impl Hemicube {
             self.vertex_face.push(code);
             let screen = if (code as usize) < FACES.len() {
                 let vp = if code == 0 { &top_vp } else { &side_vp };
-                vp.project(&ClipVertex { p: FACES[code as usize].to_clip(p), bary: [0.0; 3] })
+                vp.project(&ClipVertex { p: FACES[code as usize].to_clip(p), bary: [0.0; 3] }).snapped()
             } else {
-                ScreenVertex::default()
+                FixedVertex::default()
             };
             self.vertex_screen.push(screen);
         }
-
-        for (k, (t, &id)) in tris.iter().zip(ids).enumerate() {
-            if k % INTERRUPT_CHECK_EVERY == INTERRUPT_CHECK_EVERY - 1 && interrupted() {
-                return Err(Interrupted);
-            }
-            if id == BACKGROUND {
-                continue;
-            }
-            let [i0, i1, i2] = t.map(|i| i as usize);
-            let code = self.vertex_face[i0];
-            if (code as usize) < FACES.len() && code == self.vertex_face[i1] && code == self.vertex_face[i2] {
-                let vp = if code == 0 { &top_vp } else { &side_vp };
-                let st = [self.vertex_screen[i0], self.vertex_screen[i1], self.vertex_screen[i2]];
-                draw(&mut self.buffers[code as usize], vp, &st, id);
-                continue;
-            }
-            let p = [local[i0], local[i1], local[i2]];
-            // Entirely on or behind the shooter's tangent plane: invisible from every face.
-            if p[0].z <= 0.0 && p[1].z <= 0.0 && p[2].z <= 0.0 {
-                continue;
-            }
-            for (fi, &face) in FACES.iter().enumerate() {
-                let cv = [
-                    ClipVertex { p: face.to_clip(p[0]), bary: [1.0, 0.0, 0.0] },
-                    ClipVertex { p: face.to_clip(p[1]), bary: [0.0, 1.0, 0.0] },
-                    ClipVertex { p: face.to_clip(p[2]), bary: [0.0, 0.0, 1.0] },
-                ];
-                let (planes, vp) = if face.is_top() { (&top_planes, &top_vp) } else { (&side_planes, &side_vp) };
-                let mut poly = Polygon::triangle(cv);
-                match raster::classify(&cv, planes) {
-                    Classify::Outside => continue,
-                    Classify::Inside => {}
-                    Classify::Straddles => raster::clip(&mut poly, planes),
-                }
-                let buf = &mut self.buffers[fi];
-                raster::for_each_triangle(&poly, vp, |st| draw(buf, vp, st, id));
-            }
+        let shot = Shot {
+            local,
+            tris,
+            ids,
+            vertex_face: &self.vertex_face,
+            vertex_screen: &self.vertex_screen,
+            top_planes: [common[0], common[1], common[2], common[3], Plane { c: [0.0, 1.0, 1.0, 0.0], k: 0.0 }],
+            side_planes: [common[0], common[1], common[2], common[3], Plane { c: [0.0, 1.0, 0.0, 0.0], k: 0.0 }],
+            top_vp,
+            side_vp,
+            background_slot: (self.groups[0].row.len() - 2) as u32,
+        };
+        let delta = &self.delta;
+        let run = |g: &mut FaceGroup| g.render(&shot, interrupted).map(|()| g.accumulate(delta));
+        let [g0, g1] = &mut self.groups;
+        let (a, b) = rayon::join(|| run(g0), || run(g1));
+        let n = g0.row.len() - 2;
+        if a.is_err() || b.is_err() {
+            self.drain(|_, _| {});
+            return Err(Interrupted);
         }
-        Ok(())
+        let escaped = g0.row[n] + g1.row[n];
+        let occluders = g0.row[n + 1] + g1.row[n + 1];
+        // Every pixel is one of the three; the weights sum to `total` (1 to rounding).
+        Ok(Coverage { elements: (self.total - escaped - occluders).max(0.0), occluders, escaped })
     }
 
-    /// Sums the delta form factors per item into `f` (indexed by element), listing each element that
-    /// received anything once in `touched`, and returns where the rest went.
-    pub fn accumulate(&self, f: &mut [f64], touched: &mut Vec<u32>) -> Coverage {
-        let mut cov = Coverage::default();
-        for (fi, &face) in FACES.iter().enumerate() {
-            let w = self.delta.weights(face);
-            let buf = &self.buffers[fi];
-            for (&id, &dw) in buf.item.iter().zip(w) {
-                match id {
-                    BACKGROUND => cov.escaped += dw,
-                    OCCLUDER => cov.occluders += dw,
-                    e => {
-                        let slot = &mut f[e as usize];
-                        if *slot == 0.0 {
-                            touched.push(e);
-                        }
-                        *slot += dw;
-                        cov.elements += dw;
-                    }
-                }
+    /// Hands each element of the last row with its form factor to `f` (in element order, each
+    /// once) and clears the row. O(elements): cheaper than tracking touched entries per pixel.
+    pub fn drain(&mut self, mut f: impl FnMut(usize, f64)) {
+        let [g0, g1] = &mut self.groups;
+        let n = g0.row.len() - 2;
+        for (j, (a, b)) in g0.row[..n].iter_mut().zip(&mut g1.row[..n]).enumerate() {
+            let v = *a + *b;
+            if v != 0.0 {
+                *a = 0.0;
+                *b = 0.0;
+                f(j, v);
             }
         }
-        cov
+        for g in [g0, g1] {
+            g.row[n] = 0.0;
+            g.row[n + 1] = 0.0;
+        }
     }
 }
 
@@ -394,11 +478,10 @@ mod tests {
         }
         let ids: Vec<u32> = (0..tris.len() as u32).collect();
         for r in [8, 50, 128] {
-            let mut h = Hemicube::new(r);
-            h.render(&c, &tris, &ids, 1e-4, &|| false).unwrap();
-            let mut f = vec![0.0; tris.len()];
+            let mut h = Hemicube::new(r, tris.len());
+            let cov = h.render(&c, &tris, &ids, 1e-4, &|| false).unwrap();
             let mut touched = Vec::new();
-            let cov = h.accumulate(&mut f, &mut touched);
+            h.drain(|j, _| touched.push(j));
             assert!(cov.escaped == 0.0, "R = {r}: {cov:?}");
             assert!((cov.elements - 1.0).abs() < 1e-6);
             let mut sorted = touched.clone();
@@ -412,17 +495,16 @@ mod tests {
     fn geometry_behind_the_shooter_contributes_nothing() {
         let tris = [[0, 1, 2]];
         let verts = [Vec3::new(-5.0, -5.0, -0.1), Vec3::new(5.0, -5.0, -0.1), Vec3::new(0.0, 5.0, -2.0)];
-        let mut h = Hemicube::new(16);
-        h.render(&verts, &tris, &[0], 1e-4, &|| false).unwrap();
-        let mut f = vec![0.0; 1];
-        let cov = h.accumulate(&mut f, &mut Vec::new());
+        let mut h = Hemicube::new(16, 1);
+        let cov = h.render(&verts, &tris, &[0], 1e-4, &|| false).unwrap();
+        h.drain(|_, _| panic!("nothing is visible"));
         assert_eq!(cov.elements, 0.0);
         assert!((cov.escaped - 1.0).abs() < 1e-6);
         // Straddling the tangent plane: only the upper part counts, and it lands on side faces only.
         let verts = [Vec3::new(-5.0, 1.0, -1.0), Vec3::new(5.0, 1.0, -1.0), Vec3::new(0.0, 1.0, 1.0)];
         h.render(&verts, &tris, &[0], 1e-4, &|| false).unwrap();
         let mut f = vec![0.0; 1];
-        h.accumulate(&mut f, &mut Vec::new());
+        h.drain(|j, v| f[j] += v);
         let exact = crate::analytic::point_to_polygon(
             DVec3::ZERO,
             DVec3::Z,
@@ -436,7 +518,7 @@ mod tests {
         let verts = vec![Vec3::new(0.0, 0.0, 1.0); 3];
         let tris = vec![[0u32, 1, 2]; 10_000];
         let ids = vec![0u32; 10_000];
-        let mut h = Hemicube::new(8);
+        let mut h = Hemicube::new(8, 1);
         assert_eq!(h.render(&verts, &tris, &ids, 1e-4, &|| true), Err(Interrupted));
     }
 }

@@ -52,6 +52,9 @@ struct RenderArgs {
     /// Element budget for meshing.
     #[arg(long, default_value_t = DEFAULT_ELEMENTS)]
     elements: usize,
+    /// Elements per shooting patch (1: every element shoots).
+    #[arg(long, default_value_t = hemirad::mesh::DEFAULT_ELEMENTS_PER_PATCH)]
+    patch_elements: usize,
     /// Hemicube resolution (pixels along the top face; even).
     #[arg(long, default_value_t = DEFAULT_HEMICUBE)]
     hemicube: usize,
@@ -149,6 +152,7 @@ fn render(args: RenderArgs) -> Result<()> {
         width: args.width,
         height: args.height,
         elements: args.elements,
+        patch_elements: args.patch_elements,
         hemicube: args.hemicube,
         threshold: args.threshold,
         max_shots: args.max_shots,

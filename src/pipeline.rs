@@ -25,6 +25,8 @@ pub struct JobSettings {
     pub width: Option<usize>,
     pub height: Option<usize>,
     pub elements: usize,
+    /// Elements per shooting patch.
+    pub patch_elements: usize,
     pub hemicube: usize,
     pub threshold: f64,
     pub max_shots: Option<u64>,
@@ -42,6 +44,7 @@ impl Default for JobSettings {
             width: None,
             height: None,
             elements: DEFAULT_ELEMENTS,
+            patch_elements: crate::mesh::DEFAULT_ELEMENTS_PER_PATCH,
             hemicube: DEFAULT_HEMICUBE,
             threshold: DEFAULT_THRESHOLD,
             max_shots: None,
@@ -98,6 +101,7 @@ impl JobSettings {
             in_range("height", h, 1, caps.max_height)?;
         }
         in_range("elements", self.elements, 1, caps.max_elements)?;
+        in_range("patch_elements", self.patch_elements, 1, 64)?;
         in_range("hemicube", self.hemicube, 2, caps.max_hemicube)?;
         if !self.hemicube.is_multiple_of(2) {
             return Err(bad("hemicube", format!("{} must be even (side faces are half a face high)", self.hemicube)));
@@ -200,7 +204,10 @@ pub fn prepare(
         });
     }
     let t = Instant::now();
-    let mesh = Mesh::build(&scene, &MeshSettings { max_elements: settings.elements });
+    let mesh = Mesh::build(
+        &scene,
+        &MeshSettings { max_elements: settings.elements, elements_per_patch: settings.patch_elements },
+    );
     let mesh_seconds = t.elapsed().as_secs_f64();
     if mesh.elements.is_empty() {
         let why = if scene.stats.triangles == 0 {

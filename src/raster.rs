@@ -63,24 +63,27 @@ pub enum Classify {
     Inside,
     /// All vertices outside one plane: nothing visible.
     Outside,
-    /// Needs clipping.
-    Straddles,
+    /// Needs clipping against the planes whose bits are set (plane `k` is bit `k`); the others hold
+    /// every vertex, so clipping by them would change nothing.
+    Straddles(u8),
 }
 
 /// Classifies a triangle against planes (at most 8).
 pub fn classify(t: &[ClipVertex; 3], planes: &[Plane]) -> Classify {
-    let mut all_in = true;
-    for pl in planes {
+    let mut straddled = 0u8;
+    for (k, pl) in planes.iter().enumerate() {
         let d = [pl.distance(&t[0].p), pl.distance(&t[1].p), pl.distance(&t[2].p)];
         if d[0] < 0.0 && d[1] < 0.0 && d[2] < 0.0 {
             return Classify::Outside;
         }
-        all_in &= d[0] >= 0.0 && d[1] >= 0.0 && d[2] >= 0.0;
+        if d[0] < 0.0 || d[1] < 0.0 || d[2] < 0.0 {
+            straddled |= 1 << k;
+        }
     }
-    if all_in {
+    if straddled == 0 {
         Classify::Inside
     } else {
-        Classify::Straddles
+        Classify::Straddles(straddled)
     }
 }
 
@@ -110,37 +113,54 @@ fn intersect(a: &ClipVertex, da: f32, b: &ClipVertex, db: f32) -> ClipVertex {
     out
 }
 
-/// Sutherland–Hodgman clipping of a convex polygon by each plane in turn.
-pub fn clip(poly: &mut Polygon, planes: &[Plane]) {
-    for pl in planes {
-        if poly.len == 0 {
-            return;
-        }
-        let mut out = [ClipVertex::default(); MAX_CLIPPED];
-        let mut n = 0;
-        let mut d = [0.0f32; MAX_CLIPPED];
-        for (di, v) in d.iter_mut().zip(&poly.v[..poly.len]) {
-            *di = pl.distance(&v.p);
-        }
-        for i in 0..poly.len {
-            let j = if i + 1 == poly.len { 0 } else { i + 1 };
-            let (vi, vj) = (&poly.v[i], &poly.v[j]);
-            if d[i] >= 0.0 {
-                if n < MAX_CLIPPED {
-                    out[n] = *vi;
-                    n += 1;
-                }
-                if d[j] < 0.0 && n < MAX_CLIPPED {
-                    out[n] = intersect(vi, d[i], vj, d[j]);
-                    n += 1;
-                }
-            } else if d[j] >= 0.0 && n < MAX_CLIPPED {
-                out[n] = intersect(vi, d[i], vj, d[j]);
+/// Clips `src` by one plane into `dst` (Sutherland–Hodgman step).
+fn clip_one(src: &Polygon, dst: &mut Polygon, pl: &Plane) {
+    let mut d = [0.0f32; MAX_CLIPPED];
+    for (di, v) in d.iter_mut().zip(&src.v[..src.len]) {
+        *di = pl.distance(&v.p);
+    }
+    let mut n = 0;
+    for i in 0..src.len {
+        let j = if i + 1 == src.len { 0 } else { i + 1 };
+        let (vi, vj) = (&src.v[i], &src.v[j]);
+        if d[i] >= 0.0 {
+            if n < MAX_CLIPPED {
+                dst.v[n] = *vi;
                 n += 1;
             }
+            if d[j] < 0.0 && n < MAX_CLIPPED {
+                dst.v[n] = intersect(vi, d[i], vj, d[j]);
+                n += 1;
+            }
+        } else if d[j] >= 0.0 && n < MAX_CLIPPED {
+            dst.v[n] = intersect(vi, d[i], vj, d[j]);
+            n += 1;
         }
-        poly.v = out;
-        poly.len = n;
+    }
+    dst.len = n;
+}
+
+/// Sutherland–Hodgman clipping of a convex polygon by the planes selected in `mask` (bit `k` for
+/// `planes[k]`), in plane order.
+pub fn clip(poly: &mut Polygon, planes: &[Plane], mask: u8) {
+    let mut tmp = Polygon { v: [ClipVertex::default(); MAX_CLIPPED], len: 0 };
+    let mut in_tmp = false;
+    for (k, pl) in planes.iter().enumerate() {
+        if mask & (1 << k) == 0 {
+            continue;
+        }
+        if in_tmp {
+            clip_one(&tmp, poly, pl);
+        } else {
+            clip_one(poly, &mut tmp, pl);
+        }
+        in_tmp = !in_tmp;
+        if (if in_tmp { tmp.len } else { poly.len }) == 0 {
+            break;
+        }
+    }
+    if in_tmp {
+        *poly = tmp;
     }
 }
 
@@ -206,19 +226,43 @@ pub struct Fragment {
     pub lambda: [f32; 3],
 }
 
+/// A vertex snapped to the fixed-point grid: position in 1/256 pixel, and the depth key.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct FixedVertex {
+    pub x: i64,
+    pub y: i64,
+    pub z: f32,
+}
+
+/// Snaps a pixel coordinate to 1/256 pixel: floor(256 x + ½), without a libm call (no SSE4.1 round
+/// instruction in the baseline target).
+#[inline(always)]
+pub fn snap(v: f32) -> i64 {
+    let r = v * SUBPIXEL + 0.5;
+    let i = r as i64;
+    i - i64::from((i as f32) > r)
+}
+
+impl ScreenVertex {
+    #[inline(always)]
+    pub fn snapped(&self) -> FixedVertex {
+        FixedVertex { x: snap(self.x), y: snap(self.y), z: self.z }
+    }
+}
+
 /// Scan-converts one triangle over pixel rows `rows` (a band of the viewport), calling `f` for every
 /// pixel whose centre it covers under the tie rule. The vertex order `f` sees in `lambda` is the
 /// order given.
 #[inline(always)]
-pub fn fill(t: &[ScreenVertex; 3], width: usize, rows: std::ops::Range<usize>, mut f: impl FnMut(Fragment)) {
-    // floor(x + ½) without a libm call (no SSE4.1 round instruction in the baseline target).
-    let fx = |v: f32| {
-        let r = v * SUBPIXEL + 0.5;
-        let i = r as i64;
-        i - i64::from((i as f32) > r)
-    };
-    let px = [fx(t[0].x), fx(t[1].x), fx(t[2].x)];
-    let py = [fx(t[0].y), fx(t[1].y), fx(t[2].y)];
+pub fn fill(t: &[ScreenVertex; 3], width: usize, rows: std::ops::Range<usize>, f: impl FnMut(Fragment)) {
+    fill_fixed(&[t[0].snapped(), t[1].snapped(), t[2].snapped()], width, rows, f);
+}
+
+/// [`fill`] for vertices already snapped (so a vertex shared by many triangles is snapped once).
+#[inline(always)]
+pub fn fill_fixed(t: &[FixedVertex; 3], width: usize, rows: std::ops::Range<usize>, mut f: impl FnMut(Fragment)) {
+    let px = [t[0].x, t[1].x, t[2].x];
+    let py = [t[0].y, t[1].y, t[2].y];
     let mut area = (px[1] - px[0]) * (py[2] - py[0]) - (py[1] - py[0]) * (px[2] - px[0]);
     if area == 0 {
         return;
@@ -281,11 +325,14 @@ pub fn fill(t: &[ScreenVertex; 3], width: usize, rows: std::ops::Range<usize>, m
         inverse[orig] = pos;
     }
     let mut z_row = z_at(row[2] - bias[2], row[0] - bias[0]);
-    for yy in y0..=y1 {
+    // Exclusive ranges: `..=` iterates measurably slower in this loop.
+    for yy in y0..y1 + 1 {
         let mut w = row;
         let mut z = z_row;
-        for xx in x0..=x1 {
+        let mut entered = false;
+        for xx in x0..x1 + 1 {
             if (w[0] | w[1] | w[2]) >= 0 {
+                entered = true;
                 // Unbias for interpolation (the bias only decides ownership).
                 let l2 = (w[0] - bias[0]) as f32 * inv_area; // weight of vertex 2 (opposite edge 0)
                 let l0 = (w[1] - bias[1]) as f32 * inv_area; // weight of vertex 0
@@ -297,6 +344,9 @@ pub fn fill(t: &[ScreenVertex; 3], width: usize, rows: std::ops::Range<usize>, m
                     z,
                     lambda: [lam[inverse[0]], lam[inverse[1]], lam[inverse[2]]],
                 });
+            } else if entered {
+                // A triangle's row is one run of pixels: past its end there is nothing more.
+                break;
             }
             z += dz_dx;
             w[0] += step_x[0];
@@ -359,7 +409,7 @@ mod tests {
         let x2 = intersect(&b, planes[0].distance(&b.p), &a, planes[0].distance(&a.p));
         assert_eq!(x1.p, x2.p);
         let mut poly = Polygon::triangle([a, b, ClipVertex { p: [0.0, 3.0, 2.0, 2.0], bary: [0.0, 0.0, 1.0] }]);
-        clip(&mut poly, &planes);
+        clip(&mut poly, &planes, 1);
         assert_eq!(poly.len, 4);
         assert!(poly.v[..poly.len].iter().all(|v| planes[0].distance(&v.p) >= -1e-6));
     }

@@ -93,7 +93,7 @@ pub fn render(mesh: &Mesh, radiosity: &[Rgb], camera: &Camera, settings: &Render
         match raster::classify(&cv, &planes) {
             Classify::Outside => continue,
             Classify::Inside => {}
-            Classify::Straddles => raster::clip(&mut poly, &planes),
+            Classify::Straddles(mask) => raster::clip(&mut poly, &planes, mask),
         }
         let corners = [0, 1, 2].map(|k| radiance[mesh.corner_group[3 * e as usize + k] as usize]);
         raster::for_each_triangle(&poly, &vp, |st| {
@@ -279,7 +279,7 @@ mod tests {
 
     #[test]
     fn a_uniform_square_renders_its_radiance_without_cracks() {
-        let mesh = Mesh::build(&square_scene(false), &MeshSettings { max_elements: 200 });
+        let mesh = Mesh::build(&square_scene(false), &MeshSettings::new(200));
         let b: Vec<Rgb> = mesh.elements.iter().map(|_| Rgb::new(PI, 2.0 * PI, 0.5 * PI)).collect();
         // The square fills the view: every pixel must be covered and read L = B/π.
         let img = render(&mesh, &b, &camera(0.5, 60.0), &RenderSettings { width: 33, height: 17, supersample: 3 });
@@ -292,12 +292,12 @@ mod tests {
     #[test]
     fn single_sided_backs_are_culled_and_double_sided_show_their_back() {
         let ss = RenderSettings { width: 8, height: 8, supersample: 2 };
-        let one = Mesh::build(&square_scene(false), &MeshSettings { max_elements: 2 });
+        let one = Mesh::build(&square_scene(false), &MeshSettings::new(2));
         let b = vec![Rgb::splat(PI); one.elements.len()];
         let img = render(&one, &b, &camera(-3.0, 20.0), &ss);
         assert!(img.pixels.iter().all(|p| p[3] == 0.0));
 
-        let two = Mesh::build(&square_scene(true), &MeshSettings { max_elements: 4 });
+        let two = Mesh::build(&square_scene(true), &MeshSettings::new(4));
         let b: Vec<Rgb> = two
             .elements
             .iter()
@@ -312,7 +312,7 @@ mod tests {
     #[test]
     fn partial_coverage_is_the_footprint_average() {
         // A square seen small in the middle: total coverage × pixel area = its projected area.
-        let mesh = Mesh::build(&square_scene(false), &MeshSettings { max_elements: 2 });
+        let mesh = Mesh::build(&square_scene(false), &MeshSettings::new(2));
         let b = vec![Rgb::splat(PI); mesh.elements.len()];
         let fov = 90.0f32;
         let img = render(&mesh, &b, &camera(4.0, fov), &RenderSettings { width: 64, height: 64, supersample: 8 });

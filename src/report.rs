@@ -70,6 +70,7 @@ pub struct SettingsReport {
     pub width: usize,
     pub height: usize,
     pub elements: usize,
+    pub patch_elements: usize,
     pub hemicube: usize,
     pub threshold: f64,
     pub max_shots: Option<u64>,
@@ -82,6 +83,8 @@ pub struct SettingsReport {
 pub struct SceneReport {
     pub triangles: usize,
     pub faces: usize,
+    /// Shooting patches.
+    pub patches: usize,
     pub emitters: usize,
     pub cameras: usize,
     /// Edge length the uniform mesh was refined to, metres (`null` if unrefined).
@@ -174,6 +177,7 @@ impl Report {
                 width: p.width,
                 height: p.height,
                 elements: st.elements,
+                patch_elements: st.patch_elements,
                 hemicube: st.hemicube,
                 threshold: st.threshold,
                 max_shots: st.max_shots,
@@ -184,6 +188,7 @@ impl Report {
             scene: SceneReport {
                 triangles: p.triangles,
                 faces: mesh.faces.len(),
+                patches: mesh.patches.len(),
                 emitters: p.emitters,
                 cameras: p.cameras,
                 target_edge: mesh.stats.target_edge.is_finite().then_some(mesh.stats.target_edge),

@@ -1,12 +1,16 @@
 //! Progressive refinement radiosity (Cohen, Chen, Wallace & Greenberg 1988), in power form.
 //!
-//! Every element starts with its emission as unshot radiosity. Each shot picks the element with the
+//! Every element starts with its emission as unshot radiosity. Each shot picks the shooter with the
 //! most unshot **power** `ΔΦ_i = ΔB_i A_i` (channel sum), renders one hemicube at it to get the row
-//! `F_ij`, and gives each receiver `ΔΦ_j = ρ_j ΔΦ_i F_ij`, added to both its radiosity
-//! (`B_j += ΔΦ_j / A_j`) and its unshot power. This is the seed's update `ΔB_j = ρ_j ΔB_i F_ij A_i/A_j`
-//! (reciprocity `F_ji = F_ij A_i / A_j`) multiplied through by `A_j`, which never divides by a tiny
-//! area to form a factor: since the exact hemicube row sums to at most 1, no shot can hand out more
-//! power than it shoots — energy is never created, whatever the aliasing.
+//! `F_ij`, and gives each receiving element `ΔΦ_j = ρ_j ΔΦ_i F_ij`, added to both its radiosity
+//! (`B_j += ΔΦ_j / A_j`) and the unshot power of its patch. This is the seed's update
+//! `ΔB_j = ρ_j ΔB_i F_ij A_i/A_j` (reciprocity `F_ji = F_ij A_i / A_j`) multiplied through by `A_j`,
+//! which never divides by a tiny area to form a factor: since the exact hemicube row sums to at most
+//! 1, no shot can hand out more power than it shoots — energy is never created, whatever the aliasing.
+//!
+//! Shooters are patches (groups of a few coplanar elements, [`crate::mesh::Patch`]) while elements
+//! receive: substructuring (Cohen, Greenberg, Immel & Brock 1986). Shots scale with the patch count,
+//! the picture with the element count. With one element per patch this is plain element shooting.
 //!
 //! Only one row of `F` exists at a time (O(N) memory). Energy is accumulated in f64. The loop stops
 //! when the unshot power falls below `threshold` × the emitted power, at a shot limit, at a time
@@ -133,13 +137,10 @@ pub struct Solver<'m> {
     mesh: &'m Mesh,
     settings: SolverSettings,
     hemicube: Hemicube,
-    /// Radiosity B_j, W/m².
+    /// Radiosity B_j per element, W/m².
     radiosity: Vec<Rgb>,
-    /// Unshot power ΔΦ_j, W.
+    /// Unshot power ΔΦ_P per shooting patch, W.
     unshot: Vec<Rgb>,
-    /// Scratch: one row of F, zero outside `touched`.
-    row: Vec<f64>,
-    touched: Vec<u32>,
     local: Vec<Vec3>,
     tris: Vec<[u32; 3]>,
     ids: Vec<u32>,
@@ -159,7 +160,9 @@ pub struct Solver<'m> {
 /// What a finished (or stopped) solve leaves.
 #[derive(Clone, Debug)]
 pub struct Solution {
+    /// Per element, W/m².
     pub radiosity: Vec<Rgb>,
+    /// Per shooting patch, W.
     pub unshot: Vec<Rgb>,
     pub progress: Progress,
     pub stop: StopReason,
@@ -173,7 +176,10 @@ impl<'m> Solver<'m> {
     pub fn new(mesh: &'m Mesh, settings: SolverSettings) -> Self {
         let n = mesh.elements.len();
         let radiosity: Vec<Rgb> = mesh.elements.iter().map(|e| e.emission).collect();
-        let unshot: Vec<Rgb> = mesh.elements.iter().map(|e| e.emission * e.area).collect();
+        let mut unshot = vec![Rgb::ZERO; mesh.patches.len()];
+        for e in &mesh.elements {
+            unshot[e.patch as usize] += e.emission * e.area;
+        }
         let emitted = unshot.iter().fold(Rgb::ZERO, |a, &b| a + b);
         let total_area = mesh.element_area();
         let mean_reflectance = if total_area > 0.0 {
@@ -183,12 +189,10 @@ impl<'m> Solver<'m> {
         };
         Solver {
             mesh,
-            hemicube: Hemicube::new(settings.hemicube),
+            hemicube: Hemicube::new(settings.hemicube, n),
             settings,
             radiosity,
             unshot,
-            row: vec![0.0; n],
-            touched: Vec::new(),
             local: vec![Vec3::ZERO; mesh.positions.len()],
             tris: mesh.faces.iter().map(|f| f.v).collect(),
             ids: vec![0; mesh.faces.len()],
@@ -259,7 +263,7 @@ impl<'m> Solver<'m> {
         self.radiosity.iter().zip(&self.mesh.elements).map(|(&b, e)| b + e.reflectance * amb).collect()
     }
 
-    /// The element to shoot next (first maximum of unshot power), with the total unshot scalar.
+    /// The patch to shoot next: the first maximum of unshot power.
     fn pick_shooter(&self) -> Option<usize> {
         let mut best = None;
         let mut best_power = 0.0;
@@ -305,55 +309,59 @@ impl<'m> Solver<'m> {
         }
     }
 
-    /// Renders the hemicube at element `i` into the scratch row (`row`, `touched`).
-    fn compute_row(&mut self, i: usize, interrupted: &dyn Fn() -> bool) -> Result<Coverage, Interrupted> {
+    /// Renders the hemicube at a point of a surface with unit normal `normal`; `size` (√area of the
+    /// shooter, m) scales the eye lift and the near plane. The row is then read with
+    /// `self.hemicube.drain`.
+    fn compute_row(
+        &mut self,
+        centroid: DVec3,
+        normal: DVec3,
+        size: f64,
+        interrupted: &(dyn Fn() -> bool + Sync),
+    ) -> Result<Coverage, Interrupted> {
         let mesh = self.mesh;
-        let el = &mesh.elements[i];
-        let size = el.area.sqrt();
-        let eye = el.centroid + el.normal * (EYE_LIFT * size);
-        let (tx, ty) = el.normal.any_orthonormal_pair();
+        let eye = centroid + normal * (EYE_LIFT * size);
+        let (tx, ty) = normal.any_orthonormal_pair();
         for (l, p) in self.local.iter_mut().zip(&mesh.positions) {
             let d: DVec3 = *p - eye;
-            *l = Vec3::new(d.dot(tx) as f32, d.dot(ty) as f32, d.dot(el.normal) as f32);
+            *l = Vec3::new(d.dot(tx) as f32, d.dot(ty) as f32, d.dot(normal) as f32);
         }
         for (id, f) in self.ids.iter_mut().zip(&mesh.faces) {
             let e = mesh.element_facing(f, eye);
             *id = if e == NO_ELEMENT { OCCLUDER } else { e };
         }
         let near = (NEAR_FRACTION * size) as f32;
-        self.hemicube.render(&self.local, &self.tris, &self.ids, near, interrupted)?;
-        Ok(self.hemicube.accumulate(&mut self.row, &mut self.touched))
+        self.hemicube.render(&self.local, &self.tris, &self.ids, near, interrupted)
     }
 
-    /// The form factors `F_ij` from element `i` to every element it sees (one hemicube), without
-    /// changing the solve. For tests and reference comparisons.
+    /// The form factors `F_ij` from the centroid of element `i` to every element it sees (one
+    /// hemicube), without changing the solve. For tests and reference comparisons.
     pub fn form_factors(&mut self, i: usize) -> (Vec<(usize, f64)>, Coverage) {
+        let el = self.mesh.elements[i];
         // Never interrupted, so never an error.
-        let cov = self.compute_row(i, &|| false).unwrap_or_default();
-        let mut out: Vec<(usize, f64)> =
-            self.touched.iter().map(|&j| (j as usize, std::mem::take(&mut self.row[j as usize]))).collect();
-        self.touched.clear();
+        let cov = self.compute_row(el.centroid, el.normal, el.area.sqrt(), &|| false).unwrap_or_default();
+        let mut out = Vec::new();
+        self.hemicube.drain(|j, f| out.push((j, f)));
         out.sort_unstable_by_key(|e| e.0);
         (out, cov)
     }
 
-    /// One shot from element `i`. On interruption nothing is changed.
-    pub fn shoot(&mut self, i: usize, interrupted: &dyn Fn() -> bool) -> Result<Coverage, Interrupted> {
-        let cov = self.compute_row(i, interrupted)?;
+    /// One shot from patch `i`. On interruption nothing is changed.
+    pub fn shoot(&mut self, i: usize, interrupted: &(dyn Fn() -> bool + Sync)) -> Result<Coverage, Interrupted> {
+        let patch = self.mesh.patches[i];
+        let cov = self.compute_row(patch.centroid, patch.normal, patch.area.sqrt(), interrupted)?;
         let mesh = self.mesh;
         let shot = self.unshot[i];
         self.unshot[i] = Rgb::ZERO;
         let mut reflected = Rgb::ZERO;
-        for &j in &self.touched {
-            let j = j as usize;
-            let f = std::mem::take(&mut self.row[j]);
+        let (radiosity, unshot) = (&mut self.radiosity, &mut self.unshot);
+        self.hemicube.drain(|j, f| {
             let recv = &mesh.elements[j];
             let gained = recv.reflectance * shot * f;
-            self.radiosity[j] += gained / recv.area;
-            self.unshot[j] += gained;
+            radiosity[j] += gained / recv.area;
+            unshot[recv.patch as usize] += gained;
             reflected += gained;
-        }
-        self.touched.clear();
+        });
 
         let landed = shot * cov.elements;
         self.energy.shot += shot;

@@ -37,7 +37,7 @@ const DEGENERATE_SHAPE: f64 = 1e-12;
 pub const NO_ELEMENT: u32 = u32::MAX;
 
 /// Which side of a face an element is.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub enum Side {
     /// The counter-clockwise side (glTF front face).
     Front,
@@ -76,6 +76,25 @@ pub struct Element {
     pub reflectance: Rgb,
     /// Emitted radiosity `E = π L_e`, W/m² per channel.
     pub emission: Rgb,
+    /// The shooting patch this element belongs to.
+    pub patch: u32,
+}
+
+/// A group of coplanar elements of one surface side that shoots as one (substructuring, Cohen,
+/// Greenberg, Immel & Brock 1986): one hemicube at its centroid distributes its unshot power to the
+/// elements, which receive individually. Emitting elements are patches of their own, so direct light
+/// and its penumbrae keep the element resolution.
+#[derive(Clone, Copy, Debug)]
+pub struct Patch {
+    /// Area-weighted centroid, metres.
+    pub centroid: DVec3,
+    /// Unit normal of the radiating side.
+    pub normal: DVec3,
+    /// Σ element areas, m².
+    pub area: f64,
+    /// Its elements are `patch_elements[first..first + count]`.
+    pub first: u32,
+    pub count: u32,
 }
 
 /// A scene surface as the mesh keeps it, for reports.
@@ -111,6 +130,9 @@ pub struct Mesh {
     /// `faces[e.face].v[k]`).
     pub corner_group: Vec<u32>,
     pub group_count: usize,
+    pub patches: Vec<Patch>,
+    /// Element ids grouped by patch.
+    pub patch_elements: Vec<u32>,
     /// Length of the scene's bounding-box diagonal, metres.
     pub extent: f64,
     pub stats: MeshStats,
@@ -123,6 +145,17 @@ pub struct MeshSettings {
     /// Most elements to make (both sides of double-sided faces count). The input triangles are never
     /// merged, so a scene with more of them than this keeps them all (with a warning).
     pub max_elements: usize,
+    /// Elements per shooting patch (1: every element shoots; 4: patches twice the element size).
+    pub elements_per_patch: usize,
+}
+
+/// Default elements per shooting patch: 4 (patch edges twice the element edges).
+pub const DEFAULT_ELEMENTS_PER_PATCH: usize = 4;
+
+impl MeshSettings {
+    pub fn new(max_elements: usize) -> Self {
+        MeshSettings { max_elements, elements_per_patch: DEFAULT_ELEMENTS_PER_PATCH }
+    }
 }
 
 impl Mesh {
@@ -152,9 +185,15 @@ impl Mesh {
                     settings.max_elements
                 ));
             }
+            let mut tris = tris;
+            for (i, t) in tris.iter_mut().enumerate() {
+                t.tag = i as u32;
+            }
             (positions, tris, f64::INFINITY, RefineStats::default())
         } else {
-            refine::to_budget(positions, tris, settings.max_elements, &|t| side_count(t))
+            // Each bisection halves an area: k elements per patch means patch edges √k times longer.
+            let scale = (settings.elements_per_patch.max(1) as f64).sqrt();
+            refine::to_budget(positions, tris, settings.max_elements, scale, &|t| side_count(t))
         };
         stats.target_edge = h;
         stats.refine = refine_stats;
@@ -235,7 +274,7 @@ fn weld(scene: &Scene) -> (Vec<DVec3>, Vec<Tri>, MeshStats, Vec<SurfaceInfo>) {
                 None => [Vec3::ZERO; 3],
             };
             area += a;
-            tris.push(Tri { v, n: normals, surface: si as u32 });
+            tris.push(Tri { v, n: normals, surface: si as u32, tag: 0 });
         }
         surfaces.push(SurfaceInfo { source: s.source.clone(), material: s.material, area });
     }
@@ -271,6 +310,7 @@ fn assemble(
                 area,
                 reflectance: material.reflectance,
                 emission,
+                patch: 0,
             });
             (elements.len() - 1) as u32
         };
@@ -279,6 +319,7 @@ fn assemble(
         faces.push(Face { v: t.v, front, back, surface: t.surface, normal, offset: normal.dot(p[0]) });
     }
     let (corner_group, group_count) = smoothing_groups(&positions, &faces, &elements, tris);
+    let (patches, patch_elements) = make_patches(&mut elements, tris);
     Mesh {
         positions,
         faces,
@@ -287,10 +328,43 @@ fn assemble(
         materials: scene.materials.clone(),
         corner_group,
         group_count,
+        patches,
+        patch_elements,
         extent,
         stats,
         warnings,
     }
+}
+
+/// Groups elements into shooting patches by refinement tag and side; emitters stay single.
+fn make_patches(elements: &mut [Element], tris: &[Tri]) -> (Vec<Patch>, Vec<u32>) {
+    let mut index: HashMap<(u32, Side), u32> = HashMap::new();
+    let mut members: Vec<Vec<u32>> = Vec::new();
+    for (e, el) in elements.iter_mut().enumerate() {
+        let p = if el.emission.max_channel() > 0.0 {
+            members.push(Vec::new());
+            (members.len() - 1) as u32
+        } else {
+            *index.entry((tris[el.face as usize].tag, el.side)).or_insert_with(|| {
+                members.push(Vec::new());
+                (members.len() - 1) as u32
+            })
+        };
+        el.patch = p;
+        members[p as usize].push(e as u32);
+    }
+    let mut patches = Vec::with_capacity(members.len());
+    let mut flat = Vec::with_capacity(elements.len());
+    for m in &members {
+        let area: f64 = m.iter().map(|&e| elements[e as usize].area).sum();
+        let centroid =
+            m.iter().map(|&e| elements[e as usize].centroid * elements[e as usize].area).sum::<DVec3>() / area;
+        let normal = m.iter().map(|&e| elements[e as usize].normal * elements[e as usize].area).sum::<DVec3>();
+        let normal = normal.try_normalize().unwrap_or(elements[m[0] as usize].normal);
+        patches.push(Patch { centroid, normal, area, first: flat.len() as u32, count: m.len() as u32 });
+        flat.extend_from_slice(m);
+    }
+    (patches, flat)
 }
 
 /// Assigns each element corner a smoothing group (see the module docs). Greedy clustering against
@@ -380,7 +454,7 @@ mod tests {
     fn budget_is_met_and_area_kept() {
         let s = quad_scene(false);
         for budget in [2, 10, 100, 1000, 5000] {
-            let m = Mesh::build(&s, &MeshSettings { max_elements: budget });
+            let m = Mesh::build(&s, &MeshSettings::new(budget));
             assert!(m.elements.len() <= budget.max(2), "{} > {budget}", m.elements.len());
             assert!(m.elements.len() * 3 >= budget.min(1000), "budget {budget} gave only {}", m.elements.len());
             assert!((m.element_area() - 1.0).abs() < 1e-12);
@@ -389,7 +463,7 @@ mod tests {
 
     #[test]
     fn double_sided_faces_get_two_elements() {
-        let m = Mesh::build(&quad_scene(true), &MeshSettings { max_elements: 8 });
+        let m = Mesh::build(&quad_scene(true), &MeshSettings::new(8));
         assert_eq!(m.elements.len(), 2 * m.faces.len());
         let f = &m.faces[0];
         assert_eq!(m.elements[f.back as usize].normal, -m.elements[f.front as usize].normal);
@@ -409,7 +483,7 @@ mod tests {
             Vec3::Y,
         ];
         s.add_surface("bad", m, p, vec![[0, 1, 2], [0, 3, 4], [0, 0, 4], [0, 1, 4]]).unwrap();
-        let mesh = Mesh::build(&s, &MeshSettings { max_elements: 100 });
+        let mesh = Mesh::build(&s, &MeshSettings::new(100));
         assert_eq!(mesh.stats.degenerate_dropped, 2);
         assert_eq!(mesh.stats.non_finite_dropped, 1);
         assert!(mesh.warnings.iter().any(|w| w.contains("zero-area")));
@@ -430,7 +504,7 @@ mod tests {
             Vec3::new(0.0, 0.0, 1.0),
         ];
         s.add_surface("L", m, p, vec![[0, 1, 2], [0, 2, 3], [0, 5, 4], [0, 4, 1]]).unwrap();
-        let mesh = Mesh::build(&s, &MeshSettings { max_elements: 8 });
+        let mesh = Mesh::build(&s, &MeshSettings::new(8));
         let groups_at = |pos: DVec3| {
             let v = mesh.positions.iter().position(|&q| q == pos).unwrap() as u32;
             let mut g = std::collections::BTreeSet::new();

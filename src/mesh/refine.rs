@@ -10,12 +10,14 @@
 use glam::{DVec3, Vec3};
 use std::collections::HashMap;
 
-/// A triangle in refinement. `n` are the file's corner normals (zero when it gave none).
+/// A triangle in refinement. `n` are the file's corner normals (zero when it gave none); `tag` is
+/// inherited by both children of a split (the shooting patch a triangle belongs to).
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Tri {
     pub v: [u32; 3],
     pub n: [Vec3; 3],
     pub surface: u32,
+    pub tag: u32,
 }
 
 /// Counts for reports and tuning.
@@ -67,8 +69,8 @@ impl Bisector<'_> {
         let (na, nb, nc) = (t.n[ia], t.n[ib], t.n[ic]);
         let nm = (na + nb).normalize_or_zero();
         [
-            Tri { v: [a, m, c], n: [na, nm, nc], surface: t.surface },
-            Tri { v: [m, b, c], n: [nm, nb, nc], surface: t.surface },
+            Tri { v: [a, m, c], n: [na, nm, nc], surface: t.surface, tag: t.tag },
+            Tri { v: [m, b, c], n: [nm, nb, nc], surface: t.surface, tag: t.tag },
         ]
     }
 }
@@ -132,6 +134,27 @@ pub fn uniform(positions: &mut Vec<DVec3>, input: &[Tri], h: f64, limit: usize) 
     refine(positions, input, &|t, p| longest_edge(t, p).1 > h2, limit)
 }
 
+/// Two-level uniform refinement: patches with edges up to `h · patch_scale` (each tagged with its
+/// index), then elements with edges up to `h` inside them. `patch_scale = 1` makes every element its
+/// own patch.
+pub fn two_level(
+    positions: &mut Vec<DVec3>,
+    input: &[Tri],
+    h: f64,
+    patch_scale: f64,
+    limit: usize,
+) -> Option<(Vec<Tri>, usize)> {
+    let (mut coarse, p1) = uniform(positions, input, h * patch_scale.max(1.0), limit)?;
+    for (i, t) in coarse.iter_mut().enumerate() {
+        t.tag = i as u32;
+    }
+    if patch_scale <= 1.0 {
+        return Some((coarse, p1));
+    }
+    let (fine, p2) = uniform(positions, &coarse, h, limit)?;
+    Some((fine, p1 + p2))
+}
+
 /// A refinement that met the budget.
 struct Fit {
     h: f64,
@@ -140,13 +163,14 @@ struct Fit {
     tris: Vec<Tri>,
 }
 
-/// Finds the edge length whose uniform refinement gives the most elements not above `budget`
+/// Finds the edge length whose [`two_level`] refinement gives the most elements not above `budget`
 /// (elements per triangle from `sides`), by bracketing and bisection on log h. The input must have
 /// fewer elements than the budget.
 pub fn to_budget(
     positions: Vec<DVec3>,
     input: Vec<Tri>,
     budget: usize,
+    patch_scale: f64,
     sides: &dyn Fn(&Tri) -> usize,
 ) -> (Vec<DVec3>, Vec<Tri>, f64, RefineStats) {
     const STEP: f64 = 1.6;
@@ -164,7 +188,7 @@ pub fn to_budget(
     let mut consider = |h: f64, best: &mut Option<Fit>, too_fine: &mut Option<f64>| -> bool {
         stats.evaluations += 1;
         let mut pos = positions.clone();
-        let fit = uniform(&mut pos, &input, h, budget).and_then(|(tris, passes)| {
+        let fit = two_level(&mut pos, &input, h, patch_scale, budget).and_then(|(tris, passes)| {
             stats.closure_passes = passes;
             let count: usize = tris.iter().map(sides).sum();
             (count <= budget).then_some(Fit { h, count, positions: pos, tris })
@@ -221,7 +245,7 @@ mod tests {
             DVec3::new(1.0, 1.0, 0.0),
             DVec3::new(0.0, 1.0, 0.0),
         ];
-        let t = |v| Tri { v, n: [Vec3::ZERO; 3], surface: 0 };
+        let t = |v| Tri { v, n: [Vec3::ZERO; 3], surface: 0, tag: 0 };
         (p, vec![t([0, 1, 2]), t([0, 2, 3])])
     }
 
@@ -307,7 +331,7 @@ mod tests {
                     let d = angles[((i + 1) % n) as usize] - angles[i as usize];
                     d.rem_euclid(std::f64::consts::TAU) < std::f64::consts::PI - 0.1
                 })
-                .map(|i| Tri { v: [0, i + 1, (i + 1) % n + 1], n: [Vec3::ZERO; 3], surface: 0 })
+                .map(|i| Tri { v: [0, i + 1, (i + 1) % n + 1], n: [Vec3::ZERO; 3], surface: 0, tag: 0 })
                 .collect();
             prop_assume!(!tris.is_empty());
             let (out, _) = uniform(&mut p, &tris, h, usize::MAX).unwrap();

@@ -10,11 +10,11 @@ use hemirad::solver::{Solver, SolverSettings};
 
 /// Point-to-square form factor from one hemicube against Lambert's exact contour integral.
 fn hemicube_point_to_square(r: usize, square: [Vec3; 4]) -> (f64, f64) {
-    let mut h = Hemicube::new(r);
+    let mut h = Hemicube::new(r, 1);
     let tris = [[0u32, 1, 2], [0, 2, 3]];
     h.render(&square, &tris, &[0, 0], 1e-5, &|| false).unwrap();
     let mut f = vec![0.0];
-    h.accumulate(&mut f, &mut Vec::new());
+    h.drain(|j, v| f[j] += v);
     let exact = point_to_polygon(DVec3::ZERO, DVec3::Z, &square.map(|v| v.as_dvec3()));
     (f[0], exact)
 }
@@ -45,7 +45,7 @@ fn single_hemicube_matches_exact_point_to_square() {
 /// Σ_i A_i F_i→receiver / A_shooter over the shooter's elements: the area-to-area form factor the
 /// hemicube method approximates.
 fn area_form_factor(scene: &Scene, elements: usize, r: usize, shooter: u32, receiver: u32) -> f64 {
-    let mesh = Mesh::build(scene, &MeshSettings { max_elements: elements });
+    let mesh = Mesh::build(scene, &MeshSettings::new(elements));
     let mut solver = Solver::new(&mesh, SolverSettings { hemicube: r, ..SolverSettings::default() });
     let mut sum = 0.0;
     let mut area = 0.0;

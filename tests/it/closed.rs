@@ -66,7 +66,7 @@ fn closed_box(rho: f64, light_emission: f64) -> Scene {
 fn closed_box_with_high_reflectance_reaches_energy_balance() {
     let rho = 0.98;
     let s = closed_box(rho, 1.0);
-    let mesh = Mesh::build(&s, &MeshSettings { max_elements: 200 });
+    let mesh = Mesh::build(&s, &MeshSettings::new(200));
     let mut solver = Solver::new(
         &mesh,
         SolverSettings { hemicube: 32, threshold: 1e-3, max_shots: Some(100_000), ..SolverSettings::default() },
@@ -125,7 +125,7 @@ fn power_is_conserved_shot_by_shot_in_the_cornell_box() {
     let scene =
         hemirad::scene::load_slice(hemirad::DEFAULT_SCENE, &hemirad::scene::NoExternal, "cornell", &Default::default())
             .unwrap();
-    let mesh = Mesh::build(&scene, &MeshSettings { max_elements: 2000 });
+    let mesh = Mesh::build(&scene, &MeshSettings::new(2000));
     let mut solver =
         Solver::new(&mesh, SolverSettings { hemicube: 64, max_shots: Some(1500), ..SolverSettings::default() });
     let stop = solver.run(&CancelToken::new(), &mut Quiet);

@@ -120,7 +120,7 @@ pub fn solve(
     elements: usize,
     settings: SolverSettings,
 ) -> (Mesh, Vec<Rgb>, StopReason, hemirad::solver::Energy, u64) {
-    let mesh = Mesh::build(scene, &MeshSettings { max_elements: elements });
+    let mesh = Mesh::build(scene, &MeshSettings::new(elements));
     let mut solver = Solver::new(&mesh, settings);
     let stop = solver.run(&CancelToken::new(), &mut Quiet);
     let b = solver.radiosity().to_vec();
