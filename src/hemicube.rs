@@ -503,7 +503,7 @@ mod tests {
         // Straddling the tangent plane: only the upper part counts, and it lands on side faces only.
         let verts = [Vec3::new(-5.0, 1.0, -1.0), Vec3::new(5.0, 1.0, -1.0), Vec3::new(0.0, 1.0, 1.0)];
         h.render(&verts, &tris, &[0], 1e-4, &|| false).unwrap();
-        let mut f = vec![0.0; 1];
+        let mut f = [0.0; 1];
         h.drain(|j, v| f[j] += v);
         let exact = crate::analytic::point_to_polygon(
             DVec3::ZERO,
