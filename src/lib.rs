@@ -22,6 +22,7 @@ pub mod analytic;
 pub mod color;
 pub mod hemicube;
 pub mod mesh;
+pub mod metrics;
 pub mod output;
 pub mod pipeline;
 pub mod raster;

@@ -190,13 +190,19 @@ pub fn encode(img: &LinearImage, format: Format, display: &Display) -> Result<Ve
     }
 }
 
-/// Reads the RGBA of an EXR written by [`encode_exr`] (for tests and comparisons).
+/// Reads the first layer's R, G, B (and A, 1 when absent) of an EXR, any compression: for tests
+/// and comparisons with other renderers' output.
 pub fn decode_exr(bytes: &[u8]) -> Result<LinearImage, OutputError> {
     use exr::prelude::*;
     let img = exr::prelude::read()
         .no_deep_data()
         .largest_resolution_level()
-        .rgba_channels(
+        .specific_channels()
+        .required("R")
+        .required("G")
+        .required("B")
+        .optional("A", 1.0f32)
+        .collect_pixels(
             |res, _| LinearImage {
                 width: res.width(),
                 height: res.height(),

@@ -149,8 +149,10 @@ pub struct MeshSettings {
     pub elements_per_patch: usize,
 }
 
-/// Default elements per shooting patch: 4 (patch edges twice the element edges).
-pub const DEFAULT_ELEMENTS_PER_PATCH: usize = 4;
+/// Default elements per shooting patch: 16 (patch edges four times the element edges). On the
+/// Cornell box at 13 440 elements it takes 3 043 shots (2.4 s) to 1 % unshot where element shooting
+/// takes 43 097 (37 s), for 3.9 % instead of 2.8 % image error against a path tracer.
+pub const DEFAULT_ELEMENTS_PER_PATCH: usize = 16;
 
 impl MeshSettings {
     pub fn new(max_elements: usize) -> Self {

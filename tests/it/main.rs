@@ -6,3 +6,4 @@ mod closed;
 mod common;
 mod hard;
 mod import;
+mod reference;

@@ -1,0 +1,3 @@
+//! Subcommands of the `hemirad` binary.
+
+pub mod render;
