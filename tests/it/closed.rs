@@ -126,8 +126,10 @@ fn power_is_conserved_shot_by_shot_in_the_cornell_box() {
         hemirad::scene::load_slice(hemirad::DEFAULT_SCENE, &hemirad::scene::NoExternal, "cornell", &Default::default())
             .unwrap();
     let mesh = Mesh::build(&scene, &MeshSettings::new(2000));
-    let mut solver =
-        Solver::new(&mesh, SolverSettings { hemicube: 64, max_shots: Some(1500), ..SolverSettings::default() });
+    let mut solver = Solver::new(
+        &mesh,
+        SolverSettings { hemicube: 64, threshold: 1e-9, max_shots: Some(1500), ..SolverSettings::default() },
+    );
     let stop = solver.run(&CancelToken::new(), &mut Quiet);
     assert_eq!(stop, StopReason::MaxShots);
     let e = solver.energy();
