@@ -19,6 +19,7 @@
 //! (W/m²) is what the solver moves; power `Φ = B·A` (W) is what it conserves. See [`color`].
 
 pub mod analytic;
+pub mod bench;
 pub mod color;
 pub mod hemicube;
 pub mod mesh;
@@ -26,10 +27,12 @@ pub mod metrics;
 pub mod output;
 pub mod pipeline;
 pub mod raster;
+pub mod reference;
 pub mod render;
 pub mod report;
 pub mod scene;
 pub mod solver;
+pub mod visibility;
 
 /// The shipped Cornell box (`scenes/cornell.gltf`, self-contained), rendered when no scene is given.
 pub const DEFAULT_SCENE: &[u8] = include_bytes!("../scenes/cornell.gltf");

@@ -1,3 +1,5 @@
 //! Subcommands of the `hemirad` binary.
 
+pub mod bench;
 pub mod render;
+pub mod serve;

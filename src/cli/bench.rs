@@ -1,0 +1,506 @@
+//! `hemirad bench`: speed against error over hemicube resolution, element budget and stopping
+//! threshold, with errors from independent answers (see `hemirad::bench`), plus how the cost of a
+//! shot and the memory grow with the element count. Writes a table (stdout), `bench.csv` and
+//! `bench.png` (time against error).
+
+use anyhow::{Context, Result};
+use clap::Args;
+use hemirad::bench::{self, analytic_errors, Case, CaseScene, Errors, Run};
+use hemirad::color::Rgb;
+use hemirad::metrics::{relative_l2, unlit_pixels};
+use hemirad::output::decode_exr;
+use hemirad::pipeline::{self, Caps, JobSettings};
+use hemirad::render::LinearImage;
+use hemirad::scene::Scene;
+use std::collections::HashMap;
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+#[derive(Args)]
+pub struct BenchArgs {
+    /// A short run (about a minute) instead of the full sweep.
+    #[arg(long)]
+    quick: bool,
+    /// Folder for bench.csv and bench.png.
+    #[arg(long, default_value = "bench-out")]
+    out: PathBuf,
+    /// Largest mesh the O(N²) reference solver runs on; bigger Cornell meshes get image error only.
+    #[arg(long, default_value_t = 25_000)]
+    reference_limit: usize,
+    /// Folder with the path-traced Cornell reference (cornell_256.exr, cornell_256_mask.exr).
+    #[arg(long)]
+    reference_images: Option<PathBuf>,
+    /// A Python with Mitsuba 3 installed: times a short path-traced render of the same view and
+    /// prints how much faster hemirad reaches each error (tests/pathtrace/README.md).
+    #[arg(long)]
+    path_tracer: Option<PathBuf>,
+}
+
+/// One line of results: a run's state at one checkpoint.
+struct Row {
+    case: Case,
+    elements: usize,
+    patches: usize,
+    unshot: f64,
+    shots: u64,
+    seconds: f64,
+    mesh_seconds: f64,
+    peak_bytes: usize,
+    errors: Errors,
+    /// Total seconds to reach 1e-2 and 1e-3 (when the run got there).
+    to_1e2: Option<f64>,
+    to_1e3: Option<f64>,
+}
+
+struct PathTraced {
+    image: LinearImage,
+    unlit: Vec<bool>,
+}
+
+fn load_reference_images(dir: &Path) -> Option<PathTraced> {
+    let read = |n: &str| std::fs::read(dir.join(n)).ok().and_then(|b| decode_exr(&b).ok());
+    let image = read("cornell_256.exr")?;
+    let unlit = unlit_pixels(&read("cornell_256_mask.exr")?);
+    Some(PathTraced { image, unlit })
+}
+
+fn plan(quick: bool) -> (Vec<Case>, Vec<usize>, u64) {
+    let c = |scene, elements, patch_elements, hemicube, threshold| Case {
+        scene,
+        elements,
+        patch_elements,
+        hemicube,
+        threshold,
+        max_shots: None,
+    };
+    let mut cases = Vec::new();
+    if quick {
+        for e in [2_000, 5_000] {
+            for r in [64, 128] {
+                cases.push(c(CaseScene::Cornell, e, 16, r, 1e-2));
+            }
+        }
+        cases.push(c(CaseScene::Cornell, 3_500, 1, 100, 0.013));
+        cases.push(c(CaseScene::Cornell, 3_500, 16, 100, 0.013));
+        for s in [CaseScene::Parallel, CaseScene::Perpendicular] {
+            cases.push(c(s, 1_000, 1, 128, 1e-3));
+        }
+        cases.push(c(CaseScene::Box, 1_000, 16, 64, 1e-2));
+        (cases, vec![1_000, 2_000, 5_000, 10_000, 20_000], 40)
+    } else {
+        for e in [5_000, 20_000, 80_000] {
+            for r in [128, 256, 512] {
+                cases.push(c(CaseScene::Cornell, e, 16, r, 1e-3));
+            }
+        }
+        cases.push(c(CaseScene::Cornell, 20_000, 1, 128, 1e-2));
+        cases.push(c(CaseScene::Cornell, 3_500, 1, 100, 0.013));
+        cases.push(c(CaseScene::Cornell, 3_500, 16, 100, 0.013));
+        for s in [CaseScene::Parallel, CaseScene::Perpendicular] {
+            for r in [64, 128, 256, 512] {
+                cases.push(c(s, 2_000, 1, r, 1e-4));
+            }
+        }
+        cases.push(c(CaseScene::Sphere, 5_120, 1, 128, 1e-3));
+        cases.push(c(CaseScene::Box, 2_000, 16, 128, 1e-3));
+        (cases, vec![1_000, 2_000, 5_000, 10_000, 20_000, 50_000, 100_000, 200_000], 100)
+    }
+}
+
+fn mb(bytes: usize) -> f64 {
+    bytes as f64 / (1024.0 * 1024.0)
+}
+
+fn opt(v: Option<f64>, scale: f64, digits: usize) -> String {
+    v.map_or_else(|| "-".into(), |x| format!("{:.*}", digits, x * scale))
+}
+
+pub fn run(args: BenchArgs, peak: &dyn Fn() -> (usize, usize)) -> Result<()> {
+    std::fs::create_dir_all(&args.out).with_context(|| format!("cannot create {}", args.out.display()))?;
+    let ref_dir = args
+        .reference_images
+        .clone()
+        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/pathtrace/reference"));
+    let traced = load_reference_images(&ref_dir);
+    if traced.is_none() {
+        eprintln!("note: no path-traced reference in {}; image errors are skipped", ref_dir.display());
+    }
+    let (cases, scaling, scaling_shots) = plan(args.quick);
+    let mut scenes: HashMap<CaseScene, Scene> = HashMap::new();
+    let mut references: HashMap<(usize, usize), (Vec<Rgb>, f64)> = HashMap::new();
+    let mut rows = Vec::new();
+    let started = Instant::now();
+
+    for case in &cases {
+        let scene = scenes.entry(case.scene).or_insert_with(|| case.scene.build());
+        let (base, _) = peak();
+        let r = bench::run(case, scene);
+        let (_, top) = peak();
+        let peak_bytes = top.saturating_sub(base);
+        // The reference solve for this mesh, once per mesh.
+        let reference = if case.scene == CaseScene::Cornell && r.mesh.elements.len() <= args.reference_limit {
+            let key = (case.elements, case.patch_elements);
+            if let std::collections::hash_map::Entry::Vacant(v) = references.entry(key) {
+                eprintln!("reference solve on {} elements...", r.mesh.elements.len());
+                let sol = hemirad::reference::solve(&r.mesh);
+                eprintln!("  {:.1} s, {} form factors, {} Gauss–Seidel sweeps", sol.seconds, sol.pairs, sol.sweeps);
+                v.insert((sol.radiosity, sol.seconds));
+            }
+            references.get(&key).map(|(b, _)| b.as_slice())
+        } else {
+            None
+        };
+        rows.extend(rows_for(case, &r, peak_bytes, reference, traced.as_ref(), scene));
+        eprintln!(
+            "{} {} elements R {} → {} shots, {:.2} s",
+            case.scene.name(),
+            r.mesh.elements.len(),
+            case.hemicube,
+            r.shots,
+            r.solve_seconds
+        );
+    }
+
+    // Cost of a shot and memory against element count.
+    let cornell = scenes.entry(CaseScene::Cornell).or_insert_with(|| CaseScene::Cornell.build()).clone();
+    let mut scale_rows = Vec::new();
+    for &e in &scaling {
+        let case = Case {
+            scene: CaseScene::Cornell,
+            elements: e,
+            patch_elements: 16,
+            hemicube: 128,
+            threshold: 1e-9,
+            max_shots: Some(scaling_shots),
+        };
+        let (base, _) = peak();
+        let r = bench::run(&case, &cornell);
+        let (_, top) = peak();
+        let per_shot = r.solve_seconds / r.shots.max(1) as f64;
+        scale_rows.push((r.mesh.elements.len(), per_shot, top.saturating_sub(base)));
+        eprintln!(
+            "scaling: {} elements, {:.3} ms per shot, {:.1} MB",
+            r.mesh.elements.len(),
+            per_shot * 1e3,
+            mb(top - base)
+        );
+    }
+    let time_exp = bench::fitted_exponent(&scale_rows.iter().map(|&(n, t, _)| (n as f64, t)).collect::<Vec<_>>());
+    let mem_exp = bench::fitted_exponent(&scale_rows.iter().map(|&(n, _, m)| (n as f64, m as f64)).collect::<Vec<_>>());
+
+    let pt = match (&args.path_tracer, &traced) {
+        (Some(py), Some(t)) => path_tracer_constant(py, t).map_err(|e| eprintln!("path tracer: {e:#}")).ok(),
+        _ => None,
+    };
+
+    let table = format_table(&rows, &scale_rows, time_exp, mem_exp, pt);
+    print!("{table}");
+    std::fs::write(args.out.join("bench.txt"), &table)?;
+    std::fs::write(args.out.join("bench.csv"), csv(&rows, &scale_rows))?;
+    plot(&rows, pt, &args.out.join("bench.png"))?;
+    eprintln!(
+        "bench finished in {:.0} s; wrote {}, bench.csv, bench.png",
+        started.elapsed().as_secs_f64(),
+        args.out.join("bench.txt").display()
+    );
+    Ok(())
+}
+
+fn rows_for(
+    case: &Case,
+    r: &Run,
+    peak_bytes: usize,
+    reference: Option<&[Rgb]>,
+    traced: Option<&PathTraced>,
+    scene: &Scene,
+) -> Vec<Row> {
+    let to = |m: f64| r.checkpoints.iter().find(|c| c.unshot <= m * (1.0 + 1e-9)).map(|c| c.seconds + r.mesh_seconds);
+    let (to_1e2, to_1e3) = (to(1e-2), to(1e-3));
+    // Images are rendered only for the Cornell box at the reference's size.
+    let prepared = (case.scene == CaseScene::Cornell && traced.is_some()).then(|| {
+        let settings = JobSettings {
+            width: Some(256),
+            height: Some(256),
+            elements: case.elements,
+            patch_elements: case.patch_elements,
+            ..JobSettings::default()
+        };
+        pipeline::prepare(scene.clone(), &settings, &Caps::default(), 0.0)
+    });
+    r.checkpoints
+        .iter()
+        .map(|c| {
+            let mut errors = analytic_errors(case.scene, &r.mesh, &c.radiosity);
+            if let Some(reference) = reference {
+                errors.element = Some(hemirad::reference::element_error(&r.mesh, &c.radiosity, reference));
+                errors.surface = Some(hemirad::reference::surface_error(&r.mesh, &c.radiosity, reference));
+            }
+            if let (Some(Ok(p)), Some(t)) = (&prepared, traced) {
+                // Same scene and budget give the same mesh, so the radiosity indexes it directly.
+                if p.mesh.elements.len() == r.mesh.elements.len() {
+                    let img = p.render(&c.radiosity, None);
+                    errors.image_all = relative_l2(&img, &t.image, None).ok();
+                    errors.image_unlit = relative_l2(&img, &t.image, Some(&t.unlit)).ok();
+                }
+            }
+            Row {
+                case: *case,
+                elements: r.mesh.elements.len(),
+                patches: r.mesh.patches.len(),
+                unshot: c.unshot,
+                shots: c.shots,
+                seconds: c.seconds,
+                mesh_seconds: r.mesh_seconds,
+                peak_bytes,
+                errors,
+                to_1e2,
+                to_1e3,
+            }
+        })
+        .collect()
+}
+
+/// `e² · t` of the path tracer (its error falls as spp^-½, so time ∝ 1/e²), measured on a short
+/// render against the converged reference.
+fn path_tracer_constant(python: &Path, traced: &PathTraced) -> Result<f64> {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let dir = tempfile_dir()?;
+    let out = dir.join("pt.exr");
+    let mask = dir.join("pt_mask.exr");
+    let t = Instant::now();
+    let status = std::process::Command::new(python)
+        .current_dir(root)
+        .args([
+            "tests/pathtrace/render_reference.py",
+            "scenes/cornell.gltf",
+            "--spp",
+            "64",
+            "--pass-spp",
+            "64",
+            "--mask-spp",
+            "1",
+        ])
+        .arg("--out")
+        .arg(&out)
+        .arg("--mask")
+        .arg(&mask)
+        .status()
+        .context("cannot run the path tracer")?;
+    let wall = t.elapsed().as_secs_f64();
+    anyhow::ensure!(status.success(), "the path tracer failed");
+    let img = decode_exr(&std::fs::read(&out)?)?;
+    let e = relative_l2(&img, &traced.image, Some(&traced.unlit))?;
+    // Keep the scene loading out: what scales with spp is the render itself.
+    let json: serde_json::Value = std::fs::read(out.with_extension("json"))
+        .ok()
+        .and_then(|b| serde_json::from_slice(&b).ok())
+        .unwrap_or_default();
+    let seconds = json["render_seconds"].as_f64().unwrap_or(wall);
+    eprintln!("path tracer: 64 spp in {seconds:.2} s, {:.2} % error off the light", e * 100.0);
+    Ok(e * e * seconds)
+}
+
+fn tempfile_dir() -> Result<PathBuf> {
+    let d = std::env::temp_dir().join(format!("hemirad-bench-{}", std::process::id()));
+    std::fs::create_dir_all(&d)?;
+    Ok(d)
+}
+
+fn format_table(
+    rows: &[Row],
+    scale: &[(usize, f64, usize)],
+    time_exp: Option<f64>,
+    mem_exp: Option<f64>,
+    pt: Option<f64>,
+) -> String {
+    let mut s = String::new();
+    let _ = writeln!(
+        s,
+        "{:<13} {:>7} {:>6} {:>4} {:>8} {:>7} {:>8} {:>8} {:>8} {:>10} {:>8} {:>8} {:>8} {:>8} {:>8}{}",
+        "scene",
+        "elems",
+        "patch",
+        "R",
+        "unshot",
+        "shots",
+        "solve s",
+        "t(1e-2)",
+        "t(1e-3)",
+        "Melem-sh/s",
+        "peak MB",
+        "elem %",
+        "surf %",
+        "img %",
+        "unlit %",
+        if pt.is_some() { "  PT/hemirad" } else { "" }
+    );
+    for r in rows {
+        let eshots = r.elements as f64 * r.shots as f64 / r.seconds.max(1e-9) / 1e6;
+        let ratio = match (pt, r.errors.image_unlit) {
+            (Some(c), Some(e)) if e > 0.0 => format!("  {:>10.1}×", c / (e * e) / (r.seconds + r.mesh_seconds)),
+            _ => String::new(),
+        };
+        let _ = writeln!(
+            s,
+            "{:<13} {:>7} {:>6} {:>4} {:>8.1e} {:>7} {:>8.2} {:>8} {:>8} {:>10.1} {:>8.1} {:>8} {:>8} {:>8} {:>8}{}",
+            r.case.scene.name(),
+            r.elements,
+            r.patches,
+            r.case.hemicube,
+            r.unshot,
+            r.shots,
+            r.seconds,
+            opt(r.to_1e2, 1.0, 2),
+            opt(r.to_1e3, 1.0, 2),
+            eshots,
+            mb(r.peak_bytes),
+            opt(r.errors.element, 100.0, 2),
+            opt(r.errors.surface, 100.0, 2),
+            opt(r.errors.image_all, 100.0, 2),
+            opt(r.errors.image_unlit, 100.0, 2),
+            ratio
+        );
+    }
+    let _ = writeln!(s, "\ncost against element count (Cornell box, R 128, 16 elements per patch):");
+    let _ = writeln!(s, "{:>9} {:>12} {:>10}", "elements", "ms per shot", "peak MB");
+    for (n, t, m) in scale {
+        let _ = writeln!(s, "{:>9} {:>12.3} {:>10.1}", n, t * 1e3, mb(*m));
+    }
+    let _ = writeln!(
+        s,
+        "fitted exponents: time per shot ∝ N^{}, memory ∝ N^{}",
+        opt(time_exp, 1.0, 2),
+        opt(mem_exp, 1.0, 2)
+    );
+    let _ = writeln!(
+        s,
+        "errors: elem = area-weighted relative RMS of element radiosity, surf = worst surface mean (both against the\nanalytic answer or the reference solver on the same mesh); img/unlit = relative L2 of the 256² image against a\npath tracer over all pixels / over pixels not seeing the light. Times include meshing."
+    );
+    s
+}
+
+fn csv(rows: &[Row], scale: &[(usize, f64, usize)]) -> String {
+    let mut s = String::from(
+        "kind,scene,elements,patches,hemicube,threshold,unshot,shots,solve_seconds,mesh_seconds,seconds_to_1e-2,seconds_to_1e-3,element_shots_per_second,peak_bytes,element_error,surface_error,image_error_all,image_error_unlit\n",
+    );
+    let f = |v: Option<f64>| v.map_or_else(String::new, |x| format!("{x:.6e}"));
+    for r in rows {
+        let _ = writeln!(
+            s,
+            "run,{},{},{},{},{},{:.6e},{},{:.6},{:.6},{},{},{:.6e},{},{},{},{},{}",
+            r.case.scene.name(),
+            r.elements,
+            r.patches,
+            r.case.hemicube,
+            r.case.threshold,
+            r.unshot,
+            r.shots,
+            r.seconds,
+            r.mesh_seconds,
+            f(r.to_1e2),
+            f(r.to_1e3),
+            r.elements as f64 * r.shots as f64 / r.seconds.max(1e-9),
+            r.peak_bytes,
+            f(r.errors.element),
+            f(r.errors.surface),
+            f(r.errors.image_all),
+            f(r.errors.image_unlit)
+        );
+    }
+    for (n, t, m) in scale {
+        let _ = writeln!(s, "scaling,cornell,{n},,128,,,,{t:.6e},,,,,{m},,,,");
+    }
+    s
+}
+
+/// A plotted line: elements, hemicube resolution, elements per patch.
+type SeriesKey = (usize, usize, usize);
+
+/// Embedded so the plot draws the same everywhere (DejaVu Sans; licence beside it in benches/assets).
+const FONT: &[u8] = include_bytes!("../../benches/assets/DejaVuSans.ttf");
+
+fn plot(rows: &[Row], pt: Option<f64>, path: &Path) -> Result<()> {
+    use plotters::prelude::*;
+    use plotters::style::register_font;
+    let _ = register_font("sans-serif", FontStyle::Normal, FONT);
+    let (w, h) = (1000u32, 700u32);
+    let mut buf = vec![0u8; (w * h * 3) as usize];
+    {
+        let root = BitMapBackend::with_buffer(&mut buf, (w, h)).into_drawing_area();
+        root.fill(&WHITE).map_err(|e| anyhow::anyhow!("{e:?}"))?;
+        // Cornell runs with an image error: one line per (elements, R, patch) through its checkpoints.
+        let mut series: Vec<(SeriesKey, Vec<(f64, f64)>)> = Vec::new();
+        for r in rows.iter().filter(|r| r.case.scene == CaseScene::Cornell) {
+            let err = r.errors.image_unlit.or(r.errors.element);
+            let Some(e) = err else { continue };
+            let key = (r.elements, r.case.hemicube, r.case.patch_elements);
+            let t = r.seconds + r.mesh_seconds;
+            match series.iter_mut().find(|(k, _)| *k == key) {
+                Some((_, v)) => v.push((t, e * 100.0)),
+                None => series.push((key, vec![(t, e * 100.0)])),
+            }
+        }
+        let all: Vec<(f64, f64)> = series.iter().flat_map(|(_, v)| v.iter().copied()).collect();
+        let (tmin, tmax) = all.iter().fold((f64::INFINITY, 0.0f64), |a, p| (a.0.min(p.0), a.1.max(p.0)));
+        let (emin, emax) = all.iter().fold((f64::INFINITY, 0.0f64), |a, p| (a.0.min(p.1), a.1.max(p.1)));
+        if all.is_empty() {
+            root.present().map_err(|e| anyhow::anyhow!("{e:?}"))?;
+        } else {
+            let mut chart = ChartBuilder::on(&root)
+                .caption(
+                    "Cornell box: error against time (relative L2 off the light, vs path tracer)",
+                    ("sans-serif", 22),
+                )
+                .margin(20)
+                .x_label_area_size(45)
+                .y_label_area_size(60)
+                .build_cartesian_2d(
+                    (tmin * 0.5..tmax * 2.0).log_scale(),
+                    (emin * 0.7..(emax * 1.5).max(emin * 2.0)).log_scale(),
+                )
+                .map_err(|e| anyhow::anyhow!("{e:?}"))?;
+            chart
+                .configure_mesh()
+                .x_desc("seconds (meshing + solve)")
+                .y_desc("error %")
+                .label_style(("sans-serif", 15))
+                .draw()
+                .map_err(|e| anyhow::anyhow!("{e:?}"))?;
+            for (i, ((n, r, k), pts)) in series.iter().enumerate() {
+                let color = Palette99::pick(i).to_rgba();
+                chart
+                    .draw_series(LineSeries::new(pts.iter().copied(), color.stroke_width(2)))
+                    .map_err(|e| anyhow::anyhow!("{e:?}"))?
+                    .label(format!("{n} elements, R {r}, {k}/patch"))
+                    .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2)));
+                chart
+                    .draw_series(pts.iter().map(|&p| Circle::new(p, 3, color.filled())))
+                    .map_err(|e| anyhow::anyhow!("{e:?}"))?;
+            }
+            if let Some(c) = pt {
+                // e = sqrt(c / t) for the path tracer.
+                let line: Vec<(f64, f64)> = (0..50)
+                    .map(|i| tmin * 0.5 * (tmax * 4.0 / tmin).powf(i as f64 / 49.0))
+                    .map(|t| (t, (c / t).sqrt() * 100.0))
+                    .collect();
+                chart
+                    .draw_series(LineSeries::new(line, BLACK.stroke_width(2)))
+                    .map_err(|e| anyhow::anyhow!("{e:?}"))?
+                    .label("path tracer (Mitsuba 3, 2 threads)")
+                    .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], BLACK.stroke_width(2)));
+            }
+            chart
+                .configure_series_labels()
+                .background_style(WHITE.mix(0.8))
+                .border_style(BLACK)
+                .label_font(("sans-serif", 14))
+                .draw()
+                .map_err(|e| anyhow::anyhow!("{e:?}"))?;
+            root.present().map_err(|e| anyhow::anyhow!("{e:?}"))?;
+        }
+    }
+    let img = image::RgbImage::from_raw(w, h, buf).context("plot buffer")?;
+    img.save(path).with_context(|| format!("cannot write {}", path.display()))?;
+    Ok(())
+}

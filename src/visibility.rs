@@ -1,0 +1,98 @@
+//! Ray-cast visibility between points of the mesh, on a BVH (obvhs: PLOC build, stack traversal).
+//!
+//! Used where the hemicube's centre-point visibility is not good enough: the reference solver, and
+//! form factors computed at receivers. Coordinates are taken relative to the scene's centre so f32
+//! keeps sub-millimetre precision in scenes of a few kilometres.
+
+use crate::mesh::Mesh;
+use glam::{DVec3, Vec3A};
+use obvhs::bvh2::builder::build_bvh2_from_tris;
+use obvhs::bvh2::Bvh2;
+use obvhs::ray::Ray;
+use obvhs::triangle::Triangle;
+use obvhs::BvhBuildParams;
+use std::time::Duration;
+
+/// Endpoints are moved off their surfaces by this fraction of the scene size, and the segment is
+/// shortened by as much at both ends, so a ray does not hit the triangles it starts or ends on.
+const SURFACE_OFFSET: f64 = 1e-6;
+
+/// Segment visibility queries against every face of a mesh.
+pub struct Visibility {
+    bvh: Bvh2,
+    /// Faces in BVH primitive order, relative to `origin`.
+    tris: Vec<Triangle>,
+    origin: DVec3,
+    offset: f64,
+}
+
+impl Visibility {
+    pub fn new(mesh: &Mesh) -> Self {
+        let origin = if mesh.positions.is_empty() {
+            DVec3::ZERO
+        } else {
+            mesh.positions.iter().copied().sum::<DVec3>() / mesh.positions.len() as f64
+        };
+        let local = |i: u32| Vec3A::from((mesh.positions[i as usize] - origin).as_vec3());
+        let tris: Vec<Triangle> =
+            mesh.faces.iter().map(|f| Triangle { v0: local(f.v[0]), v1: local(f.v[1]), v2: local(f.v[2]) }).collect();
+        let bvh = build_bvh2_from_tris(&tris, BvhBuildParams::medium_build(), &mut Duration::default());
+        let ordered = bvh.primitive_indices.iter().map(|&i| tris[i as usize]).collect();
+        Visibility { bvh, tris: ordered, origin, offset: SURFACE_OFFSET * mesh.extent.max(1e-9) }
+    }
+
+    /// Whether nothing blocks the segment between `a` (on a surface with unit normal `na`) and `b`
+    /// (on a surface with normal `nb`); each endpoint is lifted off its surface along its normal.
+    pub fn clear(&self, a: DVec3, na: DVec3, b: DVec3, nb: DVec3) -> bool {
+        let a = a + na * self.offset - self.origin;
+        let b = b + nb * self.offset - self.origin;
+        let d = b - a;
+        let len = d.length();
+        // Endpoints (nearly) together, or NaN: nothing can lie between them.
+        let apart = len > 2.0 * self.offset;
+        if !apart {
+            return true;
+        }
+        let dir = (d / len).as_vec3();
+        let ray = Ray::new(Vec3A::from(a.as_vec3()), Vec3A::from(dir), self.offset as f32, (len - self.offset) as f32);
+        self.bvh.ray_traverse_miss(ray, |r, id| self.tris[id].intersect(r))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::color::{Radiance, Rgb};
+    use crate::mesh::MeshSettings;
+    use crate::scene::{Material, Scene};
+    use glam::Vec3;
+
+    #[test]
+    fn a_wall_blocks_and_a_gap_does_not() {
+        let mut s = Scene::new();
+        let m = s.add_material(Material {
+            source: None,
+            reflectance: Rgb::splat(0.5),
+            emission: Radiance::default(),
+            double_sided: false,
+        });
+        // A unit square wall in the plane x = 0.
+        let p = vec![
+            Vec3::new(0.0, 0.0, 0.0),
+            Vec3::new(0.0, 1.0, 0.0),
+            Vec3::new(0.0, 1.0, 1.0),
+            Vec3::new(0.0, 0.0, 1.0),
+        ];
+        s.add_surface("wall", m, p, vec![[0, 1, 2], [0, 2, 3]]).unwrap();
+        let mesh = Mesh::build(&s, &MeshSettings::new(50));
+        let v = Visibility::new(&mesh);
+        let n = DVec3::Z;
+        // (Points chosen off the mesh's edges and vertices: the ray-triangle test is not watertight on
+        // an edge, which sampled visibility never relies on.)
+        assert!(!v.clear(DVec3::new(-1.0, 0.437, 0.611), n, DVec3::new(1.0, 0.437, 0.611), n));
+        assert!(!v.clear(DVec3::new(-1.0, 0.1, 0.3), n, DVec3::new(1.0, 0.8, 0.7), n));
+        assert!(v.clear(DVec3::new(-1.0, 1.5, 0.5), n, DVec3::new(1.0, 1.5, 0.5), n));
+        // Points on the wall itself see each other along it (the wall does not block its own plane).
+        assert!(v.clear(DVec3::new(0.0, 0.2, 0.2), DVec3::X, DVec3::new(1.0, 0.8, 0.8), DVec3::Z));
+    }
+}
