@@ -31,6 +31,7 @@ pub mod reference;
 pub mod render;
 pub mod report;
 pub mod scene;
+pub mod server;
 pub mod solver;
 pub mod visibility;
 

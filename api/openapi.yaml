@@ -1,0 +1,570 @@
+openapi: 3.1.0
+info:
+  title: hemirad render service
+  version: 0.1.0
+  summary: Progressive-refinement radiosity for glTF 2.0 scenes, as jobs over HTTP.
+  description: |
+    Submit a glTF scene as a job, watch it converge through progressively better snapshots
+    (polling with ETags, or Server-Sent Events), and download PNG (tone-mapped sRGB) and EXR
+    (linear radiance, W·m⁻²·sr⁻¹) images and the JSON report.
+
+    Job states: `queued → running → converged | stopped | cancelled | failed`, and
+    `queued → cancelled`. The last four are final; a finished job's results stay until it is
+    deleted or until `expires_at` (its `retention_seconds` after it finished).
+
+    Every error is `application/problem+json` (RFC 9457) with a human-readable `detail`; `type`
+    is a stable `urn:hemirad:problem:*` name. Every response carries an `x-request-id` (echoed if
+    the request sent one). All limits are server configuration and are named in the errors.
+  license:
+    name: MIT OR Apache-2.0
+servers:
+  - url: http://127.0.0.1:8080
+paths:
+  /v1/jobs:
+    post:
+      operationId: submitJob
+      summary: Submit a scene as a job (or validate it with dry_run)
+      description: |
+        The body is a `.glb` (`model/gltf-binary`), a self-contained `.gltf` (`model/gltf+json`,
+        buffers as `data:` URIs), or `multipart/form-data` with a part named `scene` (the
+        `.gltf` or `.glb`), file parts that it refers to by relative URI (matched by each part's
+        `filename`, which may contain `/`), and an optional `settings` part of JSON (the same
+        fields as the query parameters; query parameters win). URIs resolve only to parts of the
+        same upload: absolute paths, `..`, `file:`, `http:` and every scheme but `data:` are
+        refused with 422. Jobs without `time_limit` get the server's solve limit.
+      parameters:
+        - $ref: '#/components/parameters/width'
+        - $ref: '#/components/parameters/height'
+        - name: elements
+          in: query
+          description: Element budget for meshing (receivers).
+          schema: {type: integer, minimum: 1}
+        - name: patch_elements
+          in: query
+          description: Elements per shooting patch (1 to 64).
+          schema: {type: integer, minimum: 1, maximum: 64}
+        - name: hemicube
+          in: query
+          description: Hemicube resolution, pixels along the top face (even).
+          schema: {type: integer, minimum: 2}
+        - name: threshold
+          in: query
+          description: Stop when unshot power falls below this fraction of the emitted power.
+          schema: {type: number, exclusiveMinimum: 0, exclusiveMaximum: 1}
+        - name: max_shots
+          in: query
+          description: Stop after this many shots.
+          schema: {type: integer, minimum: 0}
+        - name: time_limit
+          in: query
+          description: Stop after this many seconds of solving (at most the server's limit).
+          schema: {type: number, exclusiveMinimum: 0}
+        - name: camera
+          in: query
+          description: Render from the N-th camera in scene-graph order (0-based).
+          schema: {type: integer, minimum: 0}
+        - name: supersample
+          in: query
+          description: Samples per pixel along each axis.
+          schema: {type: integer, minimum: 1}
+        - $ref: '#/components/parameters/exposure'
+        - $ref: '#/components/parameters/tonemap'
+        - name: dry_run
+          in: query
+          description: Validate and mesh the scene and return its statistics without queueing.
+          schema: {type: boolean}
+        - name: Idempotency-Key
+          in: header
+          description: The same key with the same request returns the original job; with a different request, 422.
+          schema: {type: string, minLength: 1, maxLength: 255}
+      requestBody:
+        required: true
+        content:
+          model/gltf-binary:
+            schema: {type: string, contentMediaType: model/gltf-binary}
+          model/gltf+json:
+            schema: {type: string, contentMediaType: model/gltf+json}
+          multipart/form-data:
+            schema:
+              type: object
+              required: [scene]
+              properties:
+                scene:
+                  description: The .gltf or .glb file.
+                  type: string
+                  contentMediaType: application/octet-stream
+                settings:
+                  $ref: '#/components/schemas/SettingsInput'
+              additionalProperties:
+                description: A file the scene refers to, named by its filename.
+                type: string
+                contentMediaType: application/octet-stream
+      responses:
+        '200':
+          description: dry_run=true and the scene is valid; nothing was queued.
+          content:
+            application/json:
+              schema: {$ref: '#/components/schemas/DryRun'}
+        '202':
+          description: Accepted and queued (or, with `Idempotent-Replayed`, the job an earlier identical request created); poll `Location` or follow `links.events`.
+          headers:
+            Location:
+              description: The job's URL.
+              schema: {type: string}
+            Retry-After:
+              $ref: '#/components/headers/PollAfter'
+            ETag:
+              $ref: '#/components/headers/ETag'
+            Idempotent-Replayed:
+              description: '`true` when this is the job an earlier request with the same Idempotency-Key created.'
+              schema: {type: string}
+          content:
+            application/json:
+              schema: {$ref: '#/components/schemas/Job'}
+        '400': {$ref: '#/components/responses/Problem'}
+        '413': {$ref: '#/components/responses/Problem'}
+        '415': {$ref: '#/components/responses/Problem'}
+        '422': {$ref: '#/components/responses/Problem'}
+        '503': {$ref: '#/components/responses/Unavailable'}
+    get:
+      operationId: listJobs
+      summary: List jobs, newest first
+      parameters:
+        - name: state
+          in: query
+          schema: {$ref: '#/components/schemas/State'}
+        - name: limit
+          in: query
+          description: At most this many (default 100, at most 1000).
+          schema: {type: integer, minimum: 0}
+      responses:
+        '200':
+          description: The jobs
+          content:
+            application/json:
+              schema: {$ref: '#/components/schemas/JobList'}
+        '422': {$ref: '#/components/responses/Problem'}
+  /v1/jobs/{id}:
+    parameters:
+      - $ref: '#/components/parameters/id'
+    get:
+      operationId: getJob
+      summary: A job's state, progress and links
+      parameters:
+        - $ref: '#/components/parameters/IfNoneMatch'
+      responses:
+        '200':
+          description: The job
+          headers:
+            ETag: {$ref: '#/components/headers/ETag'}
+            Retry-After: {$ref: '#/components/headers/PollAfter'}
+          content:
+            application/json:
+              schema: {$ref: '#/components/schemas/Job'}
+        '304': {$ref: '#/components/responses/NotModified'}
+        '404': {$ref: '#/components/responses/Problem'}
+    delete:
+      operationId: deleteJob
+      summary: Cancel the job if needed and delete it with its results
+      responses:
+        '204':
+          description: Deleted
+        '404': {$ref: '#/components/responses/Problem'}
+  /v1/jobs/{id}/cancel:
+    parameters:
+      - $ref: '#/components/parameters/id'
+    post:
+      operationId: cancelJob
+      summary: Stop a queued or running job (idempotent)
+      description: A running solve stops within milliseconds; the job then reads `cancelled` and keeps its last snapshot.
+      responses:
+        '200':
+          description: The job had already finished; nothing changed.
+          content:
+            application/json:
+              schema: {$ref: '#/components/schemas/Job'}
+        '202':
+          description: Cancellation requested; the job becomes `cancelled` promptly.
+          content:
+            application/json:
+              schema: {$ref: '#/components/schemas/Job'}
+        '404': {$ref: '#/components/responses/Problem'}
+  /v1/jobs/{id}/image.png:
+    parameters:
+      - $ref: '#/components/parameters/id'
+    get:
+      operationId: getImagePng
+      summary: The latest snapshot as PNG (tone-mapped sRGB)
+      description: While running, the latest snapshot (with the ambient term); once done, the final image. Size and display can be changed without solving again.
+      parameters:
+        - $ref: '#/components/parameters/width'
+        - $ref: '#/components/parameters/height'
+        - $ref: '#/components/parameters/exposure'
+        - $ref: '#/components/parameters/tonemap'
+        - $ref: '#/components/parameters/IfNoneMatch'
+      responses:
+        '200':
+          description: The image
+          headers:
+            ETag: {$ref: '#/components/headers/ETag'}
+            Hemirad-Snapshot: {$ref: '#/components/headers/Snapshot'}
+          content:
+            image/png:
+              schema: {type: string, contentMediaType: image/png}
+        '304': {$ref: '#/components/responses/NotModified'}
+        '404': {$ref: '#/components/responses/Problem'}
+        '409': {$ref: '#/components/responses/Problem'}
+        '422': {$ref: '#/components/responses/Problem'}
+  /v1/jobs/{id}/image.exr:
+    parameters:
+      - $ref: '#/components/parameters/id'
+    get:
+      operationId: getImageExr
+      summary: The latest snapshot as OpenEXR (linear RGB radiance, coverage in A, 32-bit float)
+      parameters:
+        - $ref: '#/components/parameters/width'
+        - $ref: '#/components/parameters/height'
+        - $ref: '#/components/parameters/IfNoneMatch'
+      responses:
+        '200':
+          description: The image
+          headers:
+            ETag: {$ref: '#/components/headers/ETag'}
+            Hemirad-Snapshot: {$ref: '#/components/headers/Snapshot'}
+          content:
+            image/x-exr:
+              schema: {type: string, contentMediaType: image/x-exr}
+        '304': {$ref: '#/components/responses/NotModified'}
+        '404': {$ref: '#/components/responses/Problem'}
+        '409': {$ref: '#/components/responses/Problem'}
+        '422': {$ref: '#/components/responses/Problem'}
+  /v1/jobs/{id}/report.json:
+    parameters:
+      - $ref: '#/components/parameters/id'
+    get:
+      operationId: getReport
+      summary: The CLI's JSON report for the job's latest snapshot
+      description: Elements, shots, unshot fraction, stop reason (null while running), timings, warnings, energy and per-surface radiosity, as `hemirad render --report` writes it.
+      parameters:
+        - $ref: '#/components/parameters/IfNoneMatch'
+      responses:
+        '200':
+          description: The report
+          headers:
+            ETag: {$ref: '#/components/headers/ETag'}
+          content:
+            application/json:
+              schema: {$ref: '#/components/schemas/Report'}
+        '304': {$ref: '#/components/responses/NotModified'}
+        '404': {$ref: '#/components/responses/Problem'}
+        '409': {$ref: '#/components/responses/Problem'}
+  /v1/jobs/{id}/events:
+    parameters:
+      - $ref: '#/components/parameters/id'
+    get:
+      operationId: followJob
+      summary: Server-Sent Events for the job
+      description: |
+        First a `state` event with the job as it is, then `progress` events (data: Progress plus
+        `state`) as snapshots are published and a `state` event (data: Job) at every state change.
+        The stream ends after the final state, or when the server shuts down. Event ids are the
+        job's revision.
+      responses:
+        '200':
+          description: The event stream
+          content:
+            text/event-stream:
+              schema: {type: string}
+        '404': {$ref: '#/components/responses/Problem'}
+  /healthz:
+    get:
+      operationId: healthz
+      summary: Liveness
+      responses:
+        '200':
+          description: The process is serving
+          content:
+            application/json:
+              schema: {$ref: '#/components/schemas/Health'}
+  /readyz:
+    get:
+      operationId: readyz
+      summary: Readiness (503 while shutting down or while the queue is full)
+      responses:
+        '200':
+          description: New jobs would be accepted
+          content:
+            application/json:
+              schema: {$ref: '#/components/schemas/Readiness'}
+        '503': {$ref: '#/components/responses/Unavailable'}
+  /metrics:
+    get:
+      operationId: metrics
+      summary: Prometheus metrics (OpenMetrics text)
+      description: hemirad_jobs{state}, hemirad_jobs_submitted_total, hemirad_jobs_finished_total{state}, hemirad_solver_shots_total, hemirad_solve_seconds (histogram), hemirad_jobs_rejected_full_total, hemirad_sse_clients, hemirad_http_requests_total{method,route,status}.
+      responses:
+        '200':
+          description: The metrics
+          content:
+            application/openmetrics-text:
+              schema: {type: string}
+  /openapi.yaml:
+    get:
+      operationId: openapi
+      summary: This document
+      responses:
+        '200':
+          description: The OpenAPI document
+          content:
+            application/yaml:
+              schema: {type: string}
+components:
+  parameters:
+    id:
+      name: id
+      in: path
+      required: true
+      description: The job id (a UUID).
+      schema: {type: string, format: uuid}
+    width:
+      name: width
+      in: query
+      description: Image width, pixels (a missing side follows the aspect ratio).
+      schema: {type: integer, minimum: 1}
+    height:
+      name: height
+      in: query
+      description: Image height, pixels.
+      schema: {type: integer, minimum: 1}
+    exposure:
+      name: exposure
+      in: query
+      description: PNG exposure, `auto` or stops (e.g. `-1.5`).
+      schema: {type: string}
+    tonemap:
+      name: tonemap
+      in: query
+      schema: {type: string, enum: [aces, reinhard, clamp]}
+    IfNoneMatch:
+      name: If-None-Match
+      in: header
+      description: An ETag from an earlier answer; 304 if unchanged.
+      schema: {type: string}
+  headers:
+    ETag:
+      description: A strong validator (job revision, or snapshot version and view).
+      schema: {type: string}
+    PollAfter:
+      description: Seconds to wait before polling again (jobs not yet finished).
+      schema: {type: integer}
+    Snapshot:
+      description: The snapshot version shown.
+      schema: {type: integer}
+  responses:
+    Problem:
+      description: An error (RFC 9457)
+      content:
+        application/problem+json:
+          schema: {$ref: '#/components/schemas/Problem'}
+    Unavailable:
+      description: Queue full, store full, or shutting down; retry after `Retry-After` seconds.
+      headers:
+        Retry-After:
+          schema: {type: integer}
+      content:
+        application/problem+json:
+          schema: {$ref: '#/components/schemas/Problem'}
+    NotModified:
+      description: The representation named by If-None-Match is current.
+      headers:
+        ETag: {$ref: '#/components/headers/ETag'}
+  schemas:
+    State:
+      type: string
+      enum: [queued, running, converged, stopped, cancelled, failed]
+    Problem:
+      type: object
+      required: [type, title, status, detail]
+      properties:
+        type:
+          type: string
+          description: A `urn:hemirad:problem:*` name.
+        title: {type: string}
+        status: {type: integer}
+        detail: {type: string}
+        limit:
+          type: integer
+          description: The configured limit that was exceeded.
+        setting:
+          type: string
+          description: The setting at fault.
+      additionalProperties: false
+    SettingsInput:
+      type: object
+      description: Job settings (every one optional; defaults as `hemirad render`).
+      properties:
+        width: {type: integer, minimum: 1}
+        height: {type: integer, minimum: 1}
+        elements: {type: integer, minimum: 1}
+        patch_elements: {type: integer, minimum: 1, maximum: 64}
+        hemicube: {type: integer, minimum: 2}
+        threshold: {type: number}
+        max_shots: {type: integer, minimum: 0}
+        time_limit: {type: number}
+        camera: {type: integer, minimum: 0}
+        supersample: {type: integer, minimum: 1}
+        exposure:
+          type: [string, number]
+          description: '`auto` or stops.'
+        tonemap: {type: string, enum: [aces, reinhard, clamp]}
+      additionalProperties: false
+    Settings:
+      type: object
+      description: The settings in force, defaults and server limits applied.
+      required: [width, height, elements, patch_elements, hemicube, threshold, max_shots, time_limit, camera, supersample, exposure, tonemap]
+      properties:
+        width: {type: [integer, 'null']}
+        height: {type: [integer, 'null']}
+        elements: {type: integer}
+        patch_elements: {type: integer}
+        hemicube: {type: integer}
+        threshold: {type: number}
+        max_shots: {type: [integer, 'null']}
+        time_limit:
+          type: [number, 'null']
+          description: Seconds.
+        camera: {type: [integer, 'null']}
+        supersample: {type: integer}
+        exposure: {type: [string, number]}
+        tonemap: {type: string, enum: [aces, reinhard, clamp]}
+      additionalProperties: false
+    Scene:
+      type: object
+      required: [file, triangles, elements, patches, emitters, cameras, width, height, warnings]
+      properties:
+        file: {type: string}
+        triangles: {type: integer}
+        elements: {type: integer}
+        patches:
+          type: integer
+          description: Shooting patches.
+        emitters: {type: integer}
+        cameras: {type: integer}
+        width:
+          type: integer
+          description: Image width, pixels.
+        height: {type: integer}
+        warnings:
+          type: array
+          items: {type: string}
+      additionalProperties: false
+    Progress:
+      type: object
+      required: [shots, unshot_fraction, elapsed_seconds, elements, snapshot]
+      properties:
+        shots: {type: integer}
+        unshot_fraction:
+          type: number
+          description: Unshot / emitted power.
+        elapsed_seconds: {type: number}
+        elements: {type: integer}
+        snapshot:
+          type: integer
+          description: Version of the latest snapshot (0 before the first).
+      additionalProperties: false
+    Links:
+      type: object
+      required: [self, image_png, image_exr, report, events, cancel]
+      properties:
+        self: {type: string}
+        image_png: {type: string}
+        image_exr: {type: string}
+        report: {type: string}
+        events: {type: string}
+        cancel: {type: string}
+      additionalProperties: false
+    Job:
+      type: object
+      required: [id, state, created_at, started_at, finished_at, expires_at, retention_seconds, progress, stop_reason, reason, settings, scene, links, request_id]
+      properties:
+        id: {type: string, format: uuid}
+        state: {$ref: '#/components/schemas/State'}
+        created_at: {type: string, format: date-time}
+        started_at: {type: [string, 'null'], format: date-time}
+        finished_at: {type: [string, 'null'], format: date-time}
+        expires_at:
+          type: [string, 'null']
+          format: date-time
+          description: When the results will be deleted (once finished).
+        retention_seconds:
+          type: integer
+          description: How long results stay after the job finishes.
+        progress: {$ref: '#/components/schemas/Progress'}
+        stop_reason:
+          type: [string, 'null']
+          enum: [converged, max_shots, time_limit, cancelled, null]
+        reason:
+          type: [string, 'null']
+          description: Why the job failed or was cancelled.
+        settings: {$ref: '#/components/schemas/Settings'}
+        scene: {$ref: '#/components/schemas/Scene'}
+        links: {$ref: '#/components/schemas/Links'}
+        request_id:
+          type: [string, 'null']
+          description: The x-request-id of the submission.
+      additionalProperties: false
+    JobList:
+      type: object
+      required: [jobs]
+      properties:
+        jobs:
+          type: array
+          items: {$ref: '#/components/schemas/Job'}
+      additionalProperties: false
+    DryRun:
+      type: object
+      required: [valid, scene, settings]
+      properties:
+        valid: {type: boolean}
+        scene: {$ref: '#/components/schemas/Scene'}
+        settings: {$ref: '#/components/schemas/Settings'}
+      additionalProperties: false
+    Report:
+      type: object
+      description: The report of `hemirad render --report` (see its fields there); `stop_reason` is null while running.
+      required: [elements, shots, unshot_fraction, stop_reason, timings, warnings, surfaces, settings, scene, energy, ambient_irradiance, max_row_sum]
+      properties:
+        elements: {type: integer}
+        shots: {type: integer}
+        unshot_fraction: {type: number}
+        stop_reason: {type: [string, 'null']}
+        timings: {type: object}
+        warnings:
+          type: array
+          items: {type: string}
+        surfaces:
+          type: array
+          items: {type: object}
+        settings: {type: object}
+        scene: {type: object}
+        energy: {type: object}
+        ambient_irradiance:
+          type: array
+          items: {type: number}
+        max_row_sum: {type: number}
+    Health:
+      type: object
+      required: [status]
+      properties:
+        status: {type: string, enum: [ok]}
+      additionalProperties: false
+    Readiness:
+      type: object
+      required: [status, queued, queue_capacity, running, workers]
+      properties:
+        status: {type: string, enum: [ready]}
+        queued: {type: integer}
+        queue_capacity: {type: integer}
+        running: {type: integer}
+        workers: {type: integer}
+      additionalProperties: false

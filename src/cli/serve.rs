@@ -1,0 +1,204 @@
+//! `hemirad serve`: the HTTP render service; `hemirad healthcheck`: the container's probe of it.
+//!
+//! Every flag has a matching `HEMIRAD_*` environment variable, which is how a container is
+//! configured. Durations take `90`, `250ms`, `15m`, `24h`; sizes take `65536`, `64M`, `1G`.
+
+use anyhow::{bail, Context, Result};
+use clap::{Args, ValueEnum};
+use hemirad::server::config::{self, parse_duration, parse_size, Config};
+use hemirad::server::Server;
+use std::io::{Read, Write};
+use std::net::{IpAddr, Ipv4Addr, Ipv6Addr, SocketAddr, TcpStream};
+use std::time::Duration;
+
+#[derive(Clone, Copy, ValueEnum)]
+pub enum LogFormat {
+    /// Human-readable lines.
+    Text,
+    /// One JSON object per line.
+    Json,
+}
+
+#[derive(Args)]
+pub struct ServeArgs {
+    /// Address to listen on.
+    #[arg(long, env = "HEMIRAD_LISTEN", default_value = config::DEFAULT_LISTEN)]
+    listen: SocketAddr,
+    /// Jobs solving at once (default: the number of cores).
+    #[arg(long, env = "HEMIRAD_WORKERS")]
+    workers: Option<usize>,
+    /// Threads rendering images on request (default: half the cores, at least 1).
+    #[arg(long, env = "HEMIRAD_RENDER_THREADS")]
+    render_threads: Option<usize>,
+    /// Jobs that may wait for a worker; beyond that, submissions get 503 with Retry-After.
+    #[arg(long, env = "HEMIRAD_QUEUE", default_value_t = config::DEFAULT_QUEUE)]
+    queue: usize,
+    /// Jobs kept in all; the oldest finished job is evicted to make room.
+    #[arg(long, env = "HEMIRAD_MAX_JOBS", default_value_t = config::DEFAULT_MAX_JOBS)]
+    max_jobs: usize,
+    /// How long a finished job's results stay.
+    #[arg(long, env = "HEMIRAD_RETENTION", default_value = "1h", value_parser = parse_duration)]
+    retention: Duration,
+    /// Largest request body (413 beyond it).
+    #[arg(long, env = "HEMIRAD_MAX_BODY", default_value = "64M", value_parser = parse_size)]
+    max_body: usize,
+    /// Most triangles in an uploaded scene (422 beyond it).
+    #[arg(long, env = "HEMIRAD_MAX_TRIANGLES", default_value_t = config::DEFAULT_MAX_TRIANGLES)]
+    max_triangles: u64,
+    /// Largest element budget a job may ask for.
+    #[arg(long, env = "HEMIRAD_MAX_ELEMENTS", default_value_t = config::DEFAULT_MAX_ELEMENTS)]
+    max_elements: usize,
+    /// Largest image side in pixels, for jobs and re-renders.
+    #[arg(long, env = "HEMIRAD_MAX_IMAGE", default_value_t = config::DEFAULT_MAX_IMAGE_SIDE)]
+    max_image: usize,
+    /// Largest hemicube resolution.
+    #[arg(long, env = "HEMIRAD_MAX_HEMICUBE", default_value_t = config::DEFAULT_MAX_HEMICUBE)]
+    max_hemicube: usize,
+    /// Largest supersampling factor.
+    #[arg(long, env = "HEMIRAD_MAX_SUPERSAMPLE", default_value_t = config::DEFAULT_MAX_SUPERSAMPLE)]
+    max_supersample: usize,
+    /// Wall-clock limit of one solve (and the time limit of jobs that set none).
+    #[arg(long, env = "HEMIRAD_MAX_SOLVE_TIME", default_value = "10m", value_parser = parse_duration)]
+    max_solve_time: Duration,
+    /// How often a running job publishes a snapshot.
+    #[arg(long, env = "HEMIRAD_SNAPSHOT_INTERVAL", default_value = "250ms", value_parser = parse_duration)]
+    snapshot_interval: Duration,
+    /// Time to answer a request (to its response headers; event streams are unaffected).
+    #[arg(long, env = "HEMIRAD_REQUEST_TIMEOUT", default_value = "60s", value_parser = parse_duration)]
+    request_timeout: Duration,
+    /// Budget for a graceful shutdown on SIGTERM or Ctrl-C.
+    #[arg(long, env = "HEMIRAD_SHUTDOWN_TIMEOUT", default_value = "8s", value_parser = parse_duration)]
+    shutdown_timeout: Duration,
+    /// Memory for encoded images kept for repeated downloads.
+    #[arg(long, env = "HEMIRAD_IMAGE_CACHE", default_value = "64M", value_parser = parse_size)]
+    image_cache: usize,
+    /// Log format (the level comes from RUST_LOG, default `info`).
+    #[arg(long, env = "HEMIRAD_LOG_FORMAT", value_enum, default_value_t = LogFormat::Text)]
+    log_format: LogFormat,
+}
+
+impl ServeArgs {
+    fn config(&self) -> Config {
+        let d = Config::default();
+        let mut c = Config {
+            listen: self.listen,
+            workers: self.workers.unwrap_or(d.workers),
+            render_threads: self.render_threads.unwrap_or(d.render_threads),
+            queue: self.queue,
+            max_jobs: self.max_jobs,
+            retention: self.retention,
+            max_body_bytes: self.max_body,
+            max_solve_time: self.max_solve_time,
+            snapshot_interval: self.snapshot_interval,
+            request_timeout: self.request_timeout,
+            shutdown_timeout: self.shutdown_timeout,
+            image_cache_bytes: self.image_cache,
+            ..d
+        };
+        c.import.max_file_bytes = self.max_body as u64;
+        c.import.max_triangles = self.max_triangles;
+        c.caps.max_width = self.max_image;
+        c.caps.max_height = self.max_image;
+        c.caps.max_elements = self.max_elements;
+        c.caps.max_hemicube = self.max_hemicube;
+        c.caps.max_supersample = self.max_supersample;
+        c
+    }
+}
+
+fn init_logging(format: LogFormat) {
+    use tracing_subscriber::EnvFilter;
+    let filter = EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new("info"));
+    let builder = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()));
+    // A second initialisation (impossible in the binary) would only keep the first subscriber.
+    let _ = match format {
+        LogFormat::Text => builder.try_init(),
+        LogFormat::Json => builder.json().flatten_event(true).with_current_span(true).try_init(),
+    };
+}
+
+/// Completes on Ctrl-C or SIGTERM (what `docker stop` and Kubernetes send).
+async fn shutdown_signal() {
+    let ctrl_c = async {
+        if tokio::signal::ctrl_c().await.is_err() {
+            std::future::pending::<()>().await;
+        }
+    };
+    #[cfg(unix)]
+    let term = async {
+        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(mut s) => {
+                s.recv().await;
+            }
+            Err(_) => std::future::pending::<()>().await,
+        }
+    };
+    #[cfg(not(unix))]
+    let term = std::future::pending::<()>();
+    tokio::select! {
+        _ = ctrl_c => {}
+        _ = term => {}
+    }
+}
+
+pub fn run(args: ServeArgs) -> Result<()> {
+    init_logging(args.log_format);
+    let config = args.config();
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .thread_name("hemirad-http")
+        .build()
+        .context("cannot start the async runtime")?;
+    runtime.block_on(async {
+        let server = Server::bind(config.clone()).await?;
+        let addr = server.local_addr()?;
+        tracing::info!(
+            %addr,
+            workers = config.workers,
+            queue = config.queue,
+            max_body = config.max_body_bytes,
+            "hemirad serving; submit with POST http://{addr}/v1/jobs"
+        );
+        server.run(shutdown_signal()).await?;
+        anyhow::Ok(())
+    })?;
+    // Threads still inside a blocking call (a render, say) are not waited for.
+    runtime.shutdown_timeout(Duration::from_secs(1));
+    Ok(())
+}
+
+#[derive(Args)]
+pub struct HealthcheckArgs {
+    /// The address the server listens on (an unspecified address means this machine).
+    #[arg(long, env = "HEMIRAD_LISTEN", default_value = config::DEFAULT_LISTEN)]
+    listen: SocketAddr,
+    /// Give up after this long.
+    #[arg(long, default_value = "2s", value_parser = parse_duration)]
+    timeout: Duration,
+}
+
+/// GETs `/healthz` with a plain socket (the runtime image has no curl) and fails unless it is 200.
+pub fn healthcheck(args: HealthcheckArgs) -> Result<()> {
+    let mut addr = args.listen;
+    if addr.ip().is_unspecified() {
+        addr.set_ip(match addr.ip() {
+            IpAddr::V4(_) => IpAddr::V4(Ipv4Addr::LOCALHOST),
+            IpAddr::V6(_) => IpAddr::V6(Ipv6Addr::LOCALHOST),
+        });
+    }
+    let mut s = TcpStream::connect_timeout(&addr, args.timeout).with_context(|| format!("cannot connect to {addr}"))?;
+    s.set_read_timeout(Some(args.timeout))?;
+    s.set_write_timeout(Some(args.timeout))?;
+    write!(s, "GET /healthz HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\n\r\n")?;
+    let mut head = [0u8; 64];
+    let n = s.read(&mut head).context("no answer")?;
+    let line = String::from_utf8_lossy(&head[..n]);
+    let status = line.split_whitespace().nth(1).unwrap_or("");
+    if status != "200" {
+        bail!("GET http://{addr}/healthz answered {:?}", line.lines().next().unwrap_or(""));
+    }
+    Ok(())
+}

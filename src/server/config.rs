@@ -1,0 +1,213 @@
+//! Server configuration: every limit the service enforces, with its default and the reason for it.
+//!
+//! The `hemirad serve` flags (and their `HEMIRAD_*` environment variables) fill a [`Config`]; tests
+//! build one directly. Nothing here reads the environment itself.
+
+use crate::pipeline::Caps;
+use crate::scene::ImportLimits;
+use std::net::SocketAddr;
+use std::time::Duration;
+
+/// Where the service listens by default outside a container (the image sets `0.0.0.0:8080`).
+pub const DEFAULT_LISTEN: &str = "127.0.0.1:8080";
+/// Jobs that may wait for a worker. A queued job holds its meshed scene, so the queue bounds memory
+/// as much as latency.
+pub const DEFAULT_QUEUE: usize = 16;
+/// Jobs kept (queued, running and finished). Finished jobs beyond this are evicted oldest first.
+pub const DEFAULT_MAX_JOBS: usize = 100;
+/// How long a finished job's results stay, seconds.
+pub const DEFAULT_RETENTION_SECS: u64 = 3600;
+/// Largest request body, bytes: a 64 MiB `.glb` holds a few million triangles, far more than the
+/// default element budget can resolve.
+pub const DEFAULT_MAX_BODY_BYTES: usize = 64 << 20;
+/// Triangles in an uploaded scene as instanced by its nodes.
+pub const DEFAULT_MAX_TRIANGLES: u64 = 2_000_000;
+/// Element budget a job may ask for. Memory is O(elements) (one form-factor row at a time), about
+/// 1 KiB per element with the mesh and two snapshot copies, so 200 000 elements stay near 200 MiB.
+pub const DEFAULT_MAX_ELEMENTS: usize = 200_000;
+/// Largest image side, pixels, for jobs and re-renders.
+pub const DEFAULT_MAX_IMAGE_SIDE: usize = 4096;
+/// Largest hemicube resolution. Shot cost grows with R², and 1024 is already 8× the default.
+pub const DEFAULT_MAX_HEMICUBE: usize = 1024;
+/// Largest supersampling factor: render cost grows with its square.
+pub const DEFAULT_MAX_SUPERSAMPLE: usize = 8;
+/// Wall-clock budget of one solve, seconds; jobs without a `time_limit` get this one.
+pub const DEFAULT_MAX_SOLVE_SECS: u64 = 600;
+/// How often a running solve publishes a snapshot (image state and progress), milliseconds.
+pub const DEFAULT_SNAPSHOT_MS: u64 = 250;
+/// Time to response headers, seconds. Uploads of [`DEFAULT_MAX_BODY_BYTES`] need a few seconds on
+/// a slow link; event streams are not affected (their headers go out at once).
+pub const DEFAULT_REQUEST_TIMEOUT_SECS: u64 = 60;
+/// Budget for a graceful shutdown, seconds: under `docker stop`'s 10 s before SIGKILL.
+pub const DEFAULT_SHUTDOWN_TIMEOUT_SECS: u64 = 8;
+/// Encoded images kept for repeated downloads, bytes in all.
+pub const DEFAULT_IMAGE_CACHE_BYTES: usize = 64 << 20;
+/// `Retry-After` advised when the queue is full, seconds.
+pub const DEFAULT_RETRY_AFTER_SECS: u64 = 5;
+
+/// Everything the service needs to know to run.
+#[derive(Clone, Debug)]
+pub struct Config {
+    pub listen: SocketAddr,
+    /// Jobs solving at once; also the solver thread pool's size.
+    pub workers: usize,
+    /// Threads that render images on request (a pool apart from the solver's).
+    pub render_threads: usize,
+    /// Jobs that may wait for a worker.
+    pub queue: usize,
+    /// Jobs stored in all.
+    pub max_jobs: usize,
+    /// How long a finished job's results stay.
+    pub retention: Duration,
+    /// Largest request body, bytes.
+    pub max_body_bytes: usize,
+    /// Caps on uploaded scenes (file bytes follow `max_body_bytes`).
+    pub import: ImportLimits,
+    /// Caps on job settings and image sizes.
+    pub caps: Caps,
+    /// Wall-clock budget of one solve.
+    pub max_solve_time: Duration,
+    /// Interval between snapshots of a running solve.
+    pub snapshot_interval: Duration,
+    pub request_timeout: Duration,
+    pub shutdown_timeout: Duration,
+    /// Encoded images kept, bytes.
+    pub image_cache_bytes: usize,
+    /// Advised wait after a 503 for a full queue.
+    pub retry_after: Duration,
+}
+
+/// The machine's core count (1 when it cannot be told).
+pub fn cores() -> usize {
+    std::thread::available_parallelism().map(usize::from).unwrap_or(1)
+}
+
+impl Default for Config {
+    fn default() -> Self {
+        let cores = cores();
+        let max_body_bytes = DEFAULT_MAX_BODY_BYTES;
+        Config {
+            listen: SocketAddr::from(([127, 0, 0, 1], 8080)),
+            workers: cores,
+            render_threads: cores.div_ceil(2),
+            queue: DEFAULT_QUEUE,
+            max_jobs: DEFAULT_MAX_JOBS,
+            retention: Duration::from_secs(DEFAULT_RETENTION_SECS),
+            max_body_bytes,
+            import: ImportLimits {
+                max_file_bytes: max_body_bytes as u64,
+                max_triangles: DEFAULT_MAX_TRIANGLES,
+                ..ImportLimits::default()
+            },
+            caps: Caps {
+                max_width: DEFAULT_MAX_IMAGE_SIDE,
+                max_height: DEFAULT_MAX_IMAGE_SIDE,
+                max_elements: DEFAULT_MAX_ELEMENTS,
+                max_hemicube: DEFAULT_MAX_HEMICUBE,
+                max_supersample: DEFAULT_MAX_SUPERSAMPLE,
+            },
+            max_solve_time: Duration::from_secs(DEFAULT_MAX_SOLVE_SECS),
+            snapshot_interval: Duration::from_millis(DEFAULT_SNAPSHOT_MS),
+            request_timeout: Duration::from_secs(DEFAULT_REQUEST_TIMEOUT_SECS),
+            shutdown_timeout: Duration::from_secs(DEFAULT_SHUTDOWN_TIMEOUT_SECS),
+            image_cache_bytes: DEFAULT_IMAGE_CACHE_BYTES,
+            retry_after: Duration::from_secs(DEFAULT_RETRY_AFTER_SECS),
+        }
+    }
+}
+
+impl Config {
+    /// Checks that the limits make sense together.
+    pub fn validate(&self) -> Result<(), String> {
+        let positive = [
+            ("workers", self.workers),
+            ("render_threads", self.render_threads),
+            ("max_jobs", self.max_jobs),
+            ("max_body_bytes", self.max_body_bytes),
+        ];
+        for (name, v) in positive {
+            if v == 0 {
+                return Err(format!("{name} must be at least 1"));
+            }
+        }
+        // Every queued or running job is stored, so the store must hold them all at once.
+        if self.max_jobs < self.queue + self.workers {
+            return Err(format!(
+                "max_jobs ({}) must be at least queue + workers ({} + {})",
+                self.max_jobs, self.queue, self.workers
+            ));
+        }
+        if self.snapshot_interval.is_zero() {
+            return Err("the snapshot interval must be positive".into());
+        }
+        if self.max_solve_time.is_zero() {
+            return Err("the solve time limit must be positive".into());
+        }
+        Ok(())
+    }
+}
+
+/// Parses a duration: a number of seconds (`90`, `1.5`) or a number with a unit `ms`, `s`, `m`,
+/// `h` or `d` (`250ms`, `15m`, `24h`).
+pub fn parse_duration(s: &str) -> Result<Duration, String> {
+    let t = s.trim();
+    let split = t.find(|c: char| c.is_ascii_alphabetic()).unwrap_or(t.len());
+    let (num, unit) = t.split_at(split);
+    let v: f64 = num.trim().parse().map_err(|_| format!("{s:?} is not a duration (e.g. 90, 250ms, 15m, 24h)"))?;
+    let scale = match unit.trim() {
+        "" | "s" => 1.0,
+        "ms" => 1e-3,
+        "m" | "min" => 60.0,
+        "h" => 3600.0,
+        "d" => 86400.0,
+        other => return Err(format!("{s:?}: unknown unit {other:?} (use ms, s, m, h or d)")),
+    };
+    let secs = v * scale;
+    if !(secs.is_finite() && (0.0..1e12).contains(&secs)) {
+        return Err(format!("{s:?} is out of range"));
+    }
+    Ok(Duration::from_secs_f64(secs))
+}
+
+/// Parses a byte size: a number with an optional binary unit `K`, `M`, `G` (or `KiB`, `MiB`, `GiB`).
+pub fn parse_size(s: &str) -> Result<usize, String> {
+    let t = s.trim();
+    let split = t.find(|c: char| c.is_ascii_alphabetic()).unwrap_or(t.len());
+    let (num, unit) = t.split_at(split);
+    let v: u64 = num.trim().parse().map_err(|_| format!("{s:?} is not a size in bytes (e.g. 65536, 64M)"))?;
+    let shift = match unit.trim().to_ascii_lowercase().as_str() {
+        "" | "b" => 0,
+        "k" | "kib" | "kb" => 10,
+        "m" | "mib" | "mb" => 20,
+        "g" | "gib" | "gb" => 30,
+        other => return Err(format!("{s:?}: unknown unit {other:?} (use K, M or G)")),
+    };
+    v.checked_mul(1 << shift).and_then(|b| usize::try_from(b).ok()).ok_or_else(|| format!("{s:?} is too large"))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn durations_and_sizes_parse() {
+        assert_eq!(parse_duration("90").unwrap(), Duration::from_secs(90));
+        assert_eq!(parse_duration("250ms").unwrap(), Duration::from_millis(250));
+        assert_eq!(parse_duration("15m").unwrap(), Duration::from_secs(900));
+        assert_eq!(parse_duration("1.5h").unwrap(), Duration::from_secs(5400));
+        assert!(parse_duration("soon").is_err());
+        assert!(parse_duration("5 fortnights").is_err());
+        assert!(parse_duration("-1").is_err());
+        assert_eq!(parse_size("65536").unwrap(), 65536);
+        assert_eq!(parse_size("64M").unwrap(), 64 << 20);
+        assert_eq!(parse_size("2GiB").unwrap(), 2 << 30);
+        assert!(parse_size("lots").is_err());
+    }
+
+    #[test]
+    fn defaults_are_consistent() {
+        Config::default().validate().unwrap();
+        let c = Config { max_jobs: 3, queue: 4, ..Config::default() };
+        assert!(c.validate().unwrap_err().contains("max_jobs"));
+    }
+}

@@ -1,0 +1,194 @@
+//! Images and reports of a job's snapshots, made on request off the async runtime.
+//!
+//! Rendering runs in `spawn_blocking` and inside a rayon pool of its own, so it neither blocks the
+//! event loop nor takes threads from the solves; a semaphore bounds how many renders run at once.
+//! Encoded images are cached by their ETag (job, snapshot version, format and view), so polling a
+//! running job re-renders only when a new snapshot exists, and never for a `304`.
+
+use super::config::Config;
+use super::error::ApiError;
+use super::job::{JobId, JobRecord, Snapshot};
+use super::wire::ImageQuery;
+use crate::output::{self, Display, Exposure, Format};
+use crate::pipeline::{Prepared, Timings};
+use crate::report::{Report, ReportInput};
+use crate::solver::StopReason;
+use axum::body::Bytes;
+use std::collections::{HashMap, VecDeque};
+use std::sync::{Arc, Mutex};
+use tokio::sync::Semaphore;
+
+/// One view of a snapshot: size and display transform, resolved against the job's settings.
+#[derive(Clone, Debug, PartialEq)]
+pub struct View {
+    pub format: Format,
+    pub width: usize,
+    pub height: usize,
+    pub display: Display,
+}
+
+impl View {
+    /// Resolves a request: a missing size follows the job's image (keeping its aspect ratio when
+    /// only one side is given); exposure and tone curve default to the job's.
+    pub fn resolve(format: Format, q: &ImageQuery, job: &JobRecord, config: &Config) -> Result<View, ApiError> {
+        let (w0, h0) = (job.scene.width.max(1), job.scene.height.max(1));
+        let aspect = w0 as f64 / h0 as f64;
+        let (width, height) = match (q.width, q.height) {
+            (Some(w), Some(h)) => (w, h),
+            (Some(w), None) => (w, ((w as f64 / aspect).round() as usize).max(1)),
+            (None, Some(h)) => (((h as f64 * aspect).round() as usize).max(1), h),
+            (None, None) => (w0, h0),
+        };
+        let caps = &config.caps;
+        if width == 0 || height == 0 || width > caps.max_width || height > caps.max_height {
+            return Err(ApiError::Unprocessable(format!(
+                "image {width}×{height} is outside the limits 1..={}×1..={}",
+                caps.max_width, caps.max_height
+            )));
+        }
+        let exposure = q.exposure.map_or(job.settings.exposure, |e| e.0);
+        if let Exposure::Ev(ev) = exposure {
+            if !(ev.is_finite() && ev.abs() <= 64.0) {
+                return Err(ApiError::Unprocessable(format!("exposure {ev} must be `auto` or stops in -64..=64")));
+            }
+        }
+        let tonemap = q.tonemap.map_or(job.settings.tonemap, Into::into);
+        Ok(View { format, width, height, display: Display { exposure, tonemap } })
+    }
+
+    /// A strong validator for this view of snapshot `version` of job `id`.
+    pub fn etag(&self, id: JobId, version: u64) -> String {
+        let fmt = match self.format {
+            Format::Png => "png",
+            Format::Exr => "exr",
+        };
+        let mut tag = format!("\"{id}-s{version}-{fmt}-{}x{}", self.width, self.height);
+        // EXR is linear radiance: the display transform does not change its bytes.
+        if self.format == Format::Png {
+            match self.display.exposure {
+                Exposure::Auto => tag.push_str("-auto"),
+                Exposure::Ev(ev) => tag.push_str(&format!("-ev{ev}")),
+            }
+            tag.push_str(&format!("-{:?}", self.display.tonemap).to_ascii_lowercase());
+        }
+        tag.push('"');
+        tag
+    }
+}
+
+/// Encoded images by ETag, bounded in bytes; the oldest entry goes first.
+struct Cache {
+    limit: usize,
+    bytes: usize,
+    order: VecDeque<String>,
+    images: HashMap<String, Bytes>,
+}
+
+impl Cache {
+    fn get(&self, tag: &str) -> Option<Bytes> {
+        self.images.get(tag).cloned()
+    }
+
+    fn put(&mut self, tag: String, image: Bytes) {
+        if image.len() > self.limit || self.images.contains_key(&tag) {
+            return;
+        }
+        while self.bytes + image.len() > self.limit {
+            let Some(old) = self.order.pop_front() else { break };
+            if let Some(b) = self.images.remove(&old) {
+                self.bytes -= b.len();
+            }
+        }
+        self.bytes += image.len();
+        self.order.push_back(tag.clone());
+        self.images.insert(tag, image);
+    }
+}
+
+pub struct Renderer {
+    pool: Arc<rayon::ThreadPool>,
+    permits: Semaphore,
+    cache: Mutex<Cache>,
+}
+
+impl Renderer {
+    pub fn new(config: &Config) -> Result<Renderer, String> {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(config.render_threads)
+            .thread_name(|i| format!("hemirad-render-{i}"))
+            .build()
+            .map_err(|e| format!("cannot start the render threads: {e}"))?;
+        Ok(Renderer {
+            pool: Arc::new(pool),
+            permits: Semaphore::new(config.render_threads),
+            cache: Mutex::new(Cache {
+                limit: config.image_cache_bytes,
+                bytes: 0,
+                order: VecDeque::new(),
+                images: HashMap::new(),
+            }),
+        })
+    }
+
+    fn cache(&self) -> std::sync::MutexGuard<'_, Cache> {
+        self.cache.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    /// Runs `work` on the render pool from a blocking thread, at most `render_threads` at once.
+    async fn offload<T: Send + 'static>(&self, work: impl FnOnce() -> T + Send + 'static) -> Result<T, ApiError> {
+        let _permit = self.permits.acquire().await.map_err(|_| ApiError::Internal("render permits closed".into()))?;
+        let pool = self.pool.clone();
+        tokio::task::spawn_blocking(move || pool.install(work))
+            .await
+            .map_err(|e| ApiError::Internal(format!("a render task failed: {e}")))
+    }
+
+    /// The encoded image for `view` of `snap`, from the cache or freshly rendered.
+    pub async fn image(
+        &self,
+        tag: &str,
+        model: Arc<Prepared>,
+        snap: Arc<Snapshot>,
+        view: View,
+    ) -> Result<Bytes, ApiError> {
+        if let Some(b) = self.cache().get(tag) {
+            return Ok(b);
+        }
+        let encoded = self
+            .offload(move || {
+                let img = model.render(&snap.display, Some((view.width, view.height)));
+                output::encode(&img, view.format, &view.display)
+            })
+            .await?
+            .map_err(|e| ApiError::Internal(e.to_string()))?;
+        let bytes = Bytes::from(encoded);
+        self.cache().put(tag.to_owned(), bytes.clone());
+        Ok(bytes)
+    }
+
+    /// The CLI's report for `snap` as JSON. While the solve runs, `stop_reason` is `null`.
+    pub async fn report(&self, model: Arc<Prepared>, snap: Arc<Snapshot>) -> Result<Bytes, ApiError> {
+        let json = self
+            .offload(move || {
+                let report = Report::build(&ReportInput {
+                    prepared: &model,
+                    radiosity: &snap.radiosity,
+                    progress: snap.progress,
+                    // Replaced by null below while running: the report type has no "not yet".
+                    stop: snap.stop.unwrap_or(StopReason::Cancelled),
+                    energy: snap.energy,
+                    ambient: snap.ambient,
+                    max_row_sum: snap.max_row_sum,
+                    timings: Timings { solve: snap.progress.elapsed.as_secs_f64(), ..model.timings },
+                });
+                let mut value = serde_json::to_value(&report)?;
+                if snap.stop.is_none() {
+                    value["stop_reason"] = serde_json::Value::Null;
+                }
+                serde_json::to_vec_pretty(&value)
+            })
+            .await?
+            .map_err(|e| ApiError::Internal(format!("cannot encode the report: {e}")))?;
+        Ok(Bytes::from(json))
+    }
+}

@@ -1,0 +1,197 @@
+//! What the service knows about a job: its id, its state machine, its record and its snapshots.
+//!
+//! These are internal types; the JSON the API shows is built from them in [`super::wire`], so the
+//! wire format can stay put while these change.
+
+use crate::color::Rgb;
+use crate::pipeline::JobSettings;
+use crate::solver::{Energy, Progress, StopReason};
+use std::time::{Duration, SystemTime};
+use uuid::Uuid;
+
+/// A job's id: a UUIDv7, so ids sort by submission time.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub struct JobId(Uuid);
+
+impl JobId {
+    pub fn new() -> Self {
+        JobId(Uuid::now_v7())
+    }
+
+    /// Parses the text form; anything that is not a UUID names no job.
+    pub fn parse(s: &str) -> Option<JobId> {
+        Uuid::try_parse(s).ok().map(JobId)
+    }
+}
+
+impl Default for JobId {
+    fn default() -> Self {
+        JobId::new()
+    }
+}
+
+impl std::fmt::Display for JobId {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        self.0.as_hyphenated().fmt(f)
+    }
+}
+
+/// The state machine: `queued → running → converged | stopped | cancelled | failed`, and
+/// `queued → cancelled`. The last four are terminal.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum JobState {
+    Queued,
+    Running,
+    /// The unshot power fell below the threshold.
+    Converged,
+    /// A shot or time limit ended the solve first.
+    Stopped,
+    Cancelled,
+    Failed,
+}
+
+impl JobState {
+    pub const ALL: [JobState; 6] = [
+        JobState::Queued,
+        JobState::Running,
+        JobState::Converged,
+        JobState::Stopped,
+        JobState::Cancelled,
+        JobState::Failed,
+    ];
+
+    pub fn as_str(self) -> &'static str {
+        match self {
+            JobState::Queued => "queued",
+            JobState::Running => "running",
+            JobState::Converged => "converged",
+            JobState::Stopped => "stopped",
+            JobState::Cancelled => "cancelled",
+            JobState::Failed => "failed",
+        }
+    }
+
+    pub fn parse(s: &str) -> Option<JobState> {
+        JobState::ALL.into_iter().find(|st| st.as_str() == s)
+    }
+
+    pub fn is_terminal(self) -> bool {
+        !matches!(self, JobState::Queued | JobState::Running)
+    }
+
+    /// The terminal state a solve's stop reason leads to.
+    pub fn from_stop(stop: StopReason) -> JobState {
+        match stop {
+            StopReason::Converged => JobState::Converged,
+            StopReason::MaxShots | StopReason::TimeLimit => JobState::Stopped,
+            StopReason::Cancelled => JobState::Cancelled,
+        }
+    }
+}
+
+/// What the import and meshing found, fixed at submission.
+#[derive(Clone, Debug, PartialEq)]
+pub struct SceneSummary {
+    /// The upload's name as used in messages.
+    pub file: String,
+    pub triangles: usize,
+    pub elements: usize,
+    pub patches: usize,
+    pub emitters: usize,
+    pub cameras: usize,
+    /// Image size, pixels.
+    pub width: usize,
+    pub height: usize,
+    pub warnings: Vec<String>,
+}
+
+impl SceneSummary {
+    pub fn of(prepared: &crate::pipeline::Prepared, file: &str) -> Self {
+        SceneSummary {
+            file: file.to_owned(),
+            triangles: prepared.triangles,
+            elements: prepared.mesh.elements.len(),
+            patches: prepared.mesh.patches.len(),
+            emitters: prepared.emitters,
+            cameras: prepared.cameras,
+            width: prepared.width,
+            height: prepared.height,
+            warnings: prepared.warnings.clone(),
+        }
+    }
+}
+
+/// A SHA-256 of what was submitted (media type, query and body), to recognise a repeated submission.
+pub type Fingerprint = [u8; 32];
+
+/// Everything stored about a job apart from its mesh and snapshots.
+#[derive(Clone, Debug)]
+pub struct JobRecord {
+    pub id: JobId,
+    /// Bumped by the store on every change; the job's `ETag`.
+    pub revision: u64,
+    pub state: JobState,
+    /// The settings in force (defaults and server limits applied).
+    pub settings: JobSettings,
+    pub scene: SceneSummary,
+    pub created: SystemTime,
+    pub started: Option<SystemTime>,
+    pub finished: Option<SystemTime>,
+    /// When a finished job's results will be deleted.
+    pub expires: Option<SystemTime>,
+    /// How long results stay after the job finishes.
+    pub retention: Duration,
+    /// Progress of the latest snapshot (zero before the solve starts).
+    pub progress: Progress,
+    /// Version of the latest snapshot; 0 while there is none.
+    pub snapshot: u64,
+    pub stop: Option<StopReason>,
+    /// Why the job failed or was cancelled, for people.
+    pub reason: Option<String>,
+    /// The `x-request-id` of the submission, for finding it in logs.
+    pub request_id: Option<String>,
+    pub idempotency: Option<(String, Fingerprint)>,
+}
+
+impl JobRecord {
+    pub fn new(settings: JobSettings, scene: SceneSummary, retention: Duration) -> Self {
+        let elements = scene.elements;
+        JobRecord {
+            id: JobId::new(),
+            revision: 0,
+            state: JobState::Queued,
+            settings,
+            scene,
+            created: SystemTime::now(),
+            started: None,
+            finished: None,
+            expires: None,
+            retention,
+            progress: Progress { shots: 0, unshot_fraction: 1.0, elapsed: Duration::ZERO, elements },
+            snapshot: 0,
+            stop: None,
+            reason: None,
+            request_id: None,
+            idempotency: None,
+        }
+    }
+}
+
+/// One published state of a solve: what images and reports of that moment are made from. Immutable
+/// once published; shared by `Arc`, so readers never hold anything the solver needs.
+#[derive(Clone, Debug)]
+pub struct Snapshot {
+    /// 1 for the first snapshot of a job, then one more per snapshot.
+    pub version: u64,
+    /// Per element: radiosity plus the ambient term, W/m² (what images show).
+    pub display: Vec<Rgb>,
+    /// Per element: the solved radiosity alone, W/m² (what reports show).
+    pub radiosity: Vec<Rgb>,
+    pub progress: Progress,
+    pub energy: Energy,
+    /// Irradiance of the ambient term, W/m².
+    pub ambient: Rgb,
+    pub max_row_sum: f64,
+    /// Set on the last snapshot of a solve.
+    pub stop: Option<StopReason>,
+}

@@ -1,0 +1,372 @@
+//! The job manager: admission, the bounded queue, the solver pool, cancellation and expiry.
+//!
+//! Each accepted job gets a small async *driver* task. The driver waits (FIFO) for one of
+//! `workers` permits, starts the solve on the dedicated rayon pool, relays the solver's snapshots
+//! into the store and the job's status channel, and records how the job ended. The solve itself
+//! never touches the store, a lock a handler takes, or the async runtime: it only swaps snapshots
+//! into a `watch` channel.
+//!
+//! Admission is one counter of active (queued or running) jobs, refused at `queue + workers`, so a
+//! full server answers 503 at once instead of queueing without bound.
+
+use super::config::Config;
+use super::error::ApiError;
+use super::job::{Fingerprint, JobId, JobRecord, JobState, Snapshot};
+use super::metrics::{Metrics, StateLabel};
+use super::solve;
+use super::store::{InsertError, JobStore};
+use crate::pipeline::Prepared;
+use crate::solver::{CancelToken, StopReason};
+use std::collections::HashMap;
+use std::panic::AssertUnwindSafe;
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant, SystemTime};
+use tokio::sync::{oneshot, watch, Semaphore};
+use tokio_util::sync::CancellationToken;
+use tokio_util::task::TaskTracker;
+use tracing::Instrument;
+
+/// What the handlers can follow about a job that is still queued or running.
+struct Live {
+    cancel: CancellationToken,
+    status: watch::Receiver<Arc<JobRecord>>,
+}
+
+/// How a submission was taken.
+pub enum Submitted {
+    /// A new job, queued.
+    New(Arc<JobRecord>),
+    /// The same Idempotency-Key and request as an earlier job: that job.
+    Replayed(Arc<JobRecord>),
+}
+
+pub struct Manager {
+    config: Arc<Config>,
+    store: Arc<dyn JobStore>,
+    metrics: Arc<Metrics>,
+    pool: rayon::ThreadPool,
+    /// One permit per job that may solve at once; tokio's semaphore is fair, so the queue is FIFO.
+    slots: Arc<Semaphore>,
+    /// Jobs queued or running.
+    active: AtomicUsize,
+    running: AtomicUsize,
+    live: Mutex<HashMap<JobId, Live>>,
+    /// The server-wide shutdown token; every job's token is a child of it.
+    shutdown: CancellationToken,
+    draining: AtomicBool,
+    tracker: TaskTracker,
+}
+
+fn panic_message(p: &(dyn std::any::Any + Send)) -> String {
+    p.downcast_ref::<&str>()
+        .map(|s| (*s).to_owned())
+        .or_else(|| p.downcast_ref::<String>().cloned())
+        .unwrap_or_else(|| "a panic without a message".to_owned())
+}
+
+impl Manager {
+    pub fn new(
+        config: Arc<Config>,
+        store: Arc<dyn JobStore>,
+        metrics: Arc<Metrics>,
+        shutdown: CancellationToken,
+    ) -> Result<Arc<Manager>, String> {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(config.workers)
+            .thread_name(|i| format!("hemirad-solve-{i}"))
+            // Jobs catch their own panics; this only logs one that escapes a `spawn` regardless,
+            // which rayon would otherwise turn into an abort.
+            .panic_handler(|p| tracing::error!(panic = %panic_message(&*p), "a solver thread panicked"))
+            .build()
+            .map_err(|e| format!("cannot start the solver threads: {e}"))?;
+        Ok(Arc::new(Manager {
+            slots: Arc::new(Semaphore::new(config.workers)),
+            config,
+            store,
+            metrics,
+            pool,
+            active: AtomicUsize::new(0),
+            running: AtomicUsize::new(0),
+            live: Mutex::new(HashMap::new()),
+            shutdown,
+            draining: AtomicBool::new(false),
+            tracker: TaskTracker::new(),
+        }))
+    }
+
+    fn live(&self) -> std::sync::MutexGuard<'_, HashMap<JobId, Live>> {
+        // Every change under this lock is one insert or remove: a poisoned lock is still sound.
+        self.live.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    /// Most jobs that may be queued or running at once.
+    fn capacity(&self) -> usize {
+        self.config.queue + self.config.workers
+    }
+
+    pub fn running(&self) -> usize {
+        self.running.load(Ordering::SeqCst)
+    }
+
+    /// Jobs waiting for a worker.
+    pub fn queued(&self) -> usize {
+        self.active.load(Ordering::SeqCst).saturating_sub(self.running())
+    }
+
+    pub fn is_draining(&self) -> bool {
+        self.draining.load(Ordering::SeqCst)
+    }
+
+    /// Whether a submission would be admitted now.
+    pub fn has_room(&self) -> bool {
+        self.active.load(Ordering::SeqCst) < self.capacity()
+    }
+
+    /// Queues a job. `fingerprint` identifies the request for `Idempotency-Key` replays.
+    pub fn submit(
+        self: &Arc<Self>,
+        record: JobRecord,
+        model: Arc<Prepared>,
+        fingerprint: Option<Fingerprint>,
+    ) -> Result<Submitted, ApiError> {
+        if self.is_draining() {
+            return Err(ApiError::Draining);
+        }
+        let cap = self.capacity();
+        if self.active.fetch_update(Ordering::SeqCst, Ordering::SeqCst, |n| (n < cap).then_some(n + 1)).is_err() {
+            self.metrics.rejected_full.inc();
+            return Err(ApiError::QueueFull { capacity: self.config.queue, retry_after: self.config.retry_after });
+        }
+        let id = record.id;
+        let inserted = match self.store.insert(record, model.clone()) {
+            Ok(r) => r,
+            Err(e) => {
+                self.active.fetch_sub(1, Ordering::SeqCst);
+                return match e {
+                    InsertError::KeyTaken { existing, fingerprint: theirs } => {
+                        if Some(theirs) == fingerprint {
+                            self.store
+                                .get(existing)
+                                .map(Submitted::Replayed)
+                                .ok_or_else(|| ApiError::NoSuchJob(existing.to_string()))
+                        } else {
+                            Err(ApiError::IdempotencyMismatch { existing: existing.to_string() })
+                        }
+                    }
+                    InsertError::Full { capacity } => {
+                        self.metrics.rejected_full.inc();
+                        Err(ApiError::StoreFull { capacity, retry_after: self.config.retry_after })
+                    }
+                };
+            }
+        };
+        let (status_tx, status_rx) = watch::channel(inserted.clone());
+        let token = self.shutdown.child_token();
+        self.live().insert(id, Live { cancel: token.clone(), status: status_rx });
+        self.metrics.submitted.inc();
+        let span = tracing::info_span!("job", id = %id);
+        let this = self.clone();
+        self.tracker.spawn(async move { this.drive(id, model, token, status_tx).await }.instrument(span));
+        tracing::info!(job = %id, "job queued");
+        Ok(Submitted::New(inserted))
+    }
+
+    /// Asks a queued or running job to stop. Returns the job as stored and whether it was still
+    /// live (a finished job is left as it is: cancelling is idempotent).
+    pub fn cancel(&self, id: JobId) -> Option<(Arc<JobRecord>, bool)> {
+        let was_live = match self.live().get(&id) {
+            Some(l) => {
+                l.cancel.cancel();
+                true
+            }
+            None => false,
+        };
+        self.store.get(id).map(|r| (r, was_live))
+    }
+
+    /// Cancels a job if needed and deletes it with its results.
+    pub fn delete(&self, id: JobId) -> bool {
+        if let Some(l) = self.live().get(&id) {
+            l.cancel.cancel();
+        }
+        self.store.remove(id).is_some()
+    }
+
+    /// A receiver of the job's record as it changes; `None` once the job has finished (its stored
+    /// record is then final).
+    pub fn subscribe(&self, id: JobId) -> Option<watch::Receiver<Arc<JobRecord>>> {
+        self.live().get(&id).map(|l| l.status.clone())
+    }
+
+    /// Stops admitting jobs and cancels every queued and running one.
+    pub fn begin_shutdown(&self) {
+        self.draining.store(true, Ordering::SeqCst);
+        self.shutdown.cancel();
+    }
+
+    /// Waits until every driver has recorded how its job ended.
+    pub async fn wait_idle(&self) {
+        self.tracker.close();
+        self.tracker.wait().await;
+    }
+
+    /// Deletes expired jobs until shutdown.
+    pub async fn sweep_until_shutdown(self: Arc<Self>) {
+        let period = (self.config.retention / 4).clamp(Duration::from_millis(50), Duration::from_secs(30));
+        loop {
+            tokio::select! {
+                _ = self.shutdown.cancelled() => return,
+                _ = tokio::time::sleep(period) => {
+                    let gone = self.store.expire(SystemTime::now());
+                    if !gone.is_empty() {
+                        tracing::info!(count = gone.len(), "expired finished jobs");
+                    }
+                }
+            }
+        }
+    }
+
+    /// Changes the stored record and tells the job's followers.
+    fn update(&self, id: JobId, status: &watch::Sender<Arc<JobRecord>>, mut change: impl FnMut(&mut JobRecord)) {
+        if let Some(r) = self.store.update(id, &mut change) {
+            status.send_replace(r);
+        }
+    }
+
+    fn publish(&self, id: JobId, status: &watch::Sender<Arc<JobRecord>>, snap: Arc<Snapshot>) {
+        let mut new_shots = 0;
+        self.store.put_snapshot(id, snap.clone());
+        self.update(id, status, |r| {
+            new_shots = snap.progress.shots.saturating_sub(r.progress.shots);
+            r.progress = snap.progress;
+            r.snapshot = snap.version;
+        });
+        self.metrics.shots.inc_by(new_shots);
+    }
+
+    fn finish(
+        &self,
+        id: JobId,
+        status: &watch::Sender<Arc<JobRecord>>,
+        state: JobState,
+        stop: Option<StopReason>,
+        reason: Option<String>,
+    ) {
+        let now = SystemTime::now();
+        self.update(id, status, |r| {
+            r.state = state;
+            r.stop = stop;
+            r.reason = reason.clone();
+            r.finished = Some(now);
+            r.expires = Some(now + r.retention);
+        });
+        self.metrics.finished.get_or_create(&StateLabel { state: state.as_str().into() }).inc();
+        tracing::info!(state = state.as_str(), reason = reason.as_deref().unwrap_or(""), "job finished");
+    }
+
+    fn cancel_reason(&self) -> String {
+        if self.shutdown.is_cancelled() {
+            "the server shut down".to_owned()
+        } else {
+            "cancelled by request".to_owned()
+        }
+    }
+
+    async fn drive(
+        self: Arc<Self>,
+        id: JobId,
+        model: Arc<Prepared>,
+        token: CancellationToken,
+        status: watch::Sender<Arc<JobRecord>>,
+    ) {
+        let permit = tokio::select! {
+            biased;
+            _ = token.cancelled() => None,
+            p = self.slots.clone().acquire_owned() => p.ok(),
+        };
+        match permit {
+            None => self.finish(id, &status, JobState::Cancelled, None, Some(self.cancel_reason())),
+            Some(permit) => {
+                self.running.fetch_add(1, Ordering::SeqCst);
+                self.solve(id, model, &token, &status).await;
+                self.running.fetch_sub(1, Ordering::SeqCst);
+                drop(permit);
+            }
+        }
+        self.live().remove(&id);
+        self.active.fetch_sub(1, Ordering::SeqCst);
+        // Dropping `status` closes the job's channel: event streams send the final state and end.
+    }
+
+    async fn solve(
+        &self,
+        id: JobId,
+        model: Arc<Prepared>,
+        token: &CancellationToken,
+        status: &watch::Sender<Arc<JobRecord>>,
+    ) {
+        if token.is_cancelled() {
+            self.finish(id, status, JobState::Cancelled, None, Some(self.cancel_reason()));
+            return;
+        }
+        self.update(id, status, |r| {
+            r.state = JobState::Running;
+            r.started = Some(SystemTime::now());
+        });
+        tracing::info!("solving");
+        let cancel = CancelToken::new();
+        let (snap_tx, mut snap_rx) = watch::channel::<Option<Arc<Snapshot>>>(None);
+        let (done_tx, mut done_rx) = oneshot::channel();
+        {
+            let (cancel, interval, span) = (cancel.clone(), self.config.snapshot_interval, tracing::Span::current());
+            self.pool.spawn(move || {
+                let _entered = span.enter();
+                let result =
+                    std::panic::catch_unwind(AssertUnwindSafe(|| solve::run(&model, &cancel, interval, &snap_tx)));
+                // The driver may be gone only if the runtime is shutting down; nothing to tell then.
+                let _ = done_tx.send(result.map_err(|p| panic_message(&*p)));
+            });
+        }
+        let started = Instant::now();
+        let (mut snapshots_open, mut cancel_sent) = (true, false);
+        let outcome = loop {
+            tokio::select! {
+                r = &mut done_rx => break r,
+                _ = token.cancelled(), if !cancel_sent => {
+                    cancel.cancel();
+                    cancel_sent = true;
+                }
+                changed = snap_rx.changed(), if snapshots_open => match changed {
+                    Ok(()) => {
+                        let latest = snap_rx.borrow_and_update().clone();
+                        if let Some(s) = latest {
+                            self.publish(id, status, s);
+                        }
+                    }
+                    Err(_) => snapshots_open = false,
+                },
+            }
+        };
+        self.metrics.solve_seconds.observe(started.elapsed().as_secs_f64());
+        match outcome {
+            Ok(Ok(last)) => {
+                let stop = last.stop.unwrap_or(StopReason::Cancelled);
+                self.publish(id, status, last);
+                let state = JobState::from_stop(stop);
+                let reason = (state == JobState::Cancelled).then(|| self.cancel_reason());
+                self.finish(id, status, state, Some(stop), reason);
+            }
+            Ok(Err(panic)) => {
+                tracing::error!(%panic, "the solve panicked");
+                let reason = "internal error: the solve failed (the server log has the details)".to_owned();
+                self.finish(id, status, JobState::Failed, None, Some(reason));
+            }
+            Err(_) => {
+                tracing::error!("the solver thread ended without an answer");
+                let reason = "internal error: the solver thread ended without an answer".to_owned();
+                self.finish(id, status, JobState::Failed, None, Some(reason));
+            }
+        }
+    }
+}

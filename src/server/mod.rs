@@ -1,0 +1,171 @@
+//! The HTTP render service behind `hemirad serve`: clients submit glTF scenes as jobs, watch them
+//! converge through progressively better snapshots, and download PNG and EXR images.
+//!
+//! The modules, in the order a request meets them:
+//!
+//! * [`routes`] — the router ([`app`]), middleware and handlers; [`error`] — the one error type and
+//!   its `application/problem+json` form; [`wire`] — the JSON shapes of `api/openapi.yaml`.
+//! * [`upload`] — media types, the body limit, multipart parts, and import plus meshing.
+//! * [`manager`] — admission, the bounded FIFO queue, the solver pool, cancellation, expiry;
+//!   [`solve`] — the job body that runs on the pool and publishes snapshots.
+//! * [`store`] — the [`JobStore`](store::JobStore) interface and its in-memory implementation;
+//!   [`job`] — ids, states, records, snapshots.
+//! * [`images`] — rendering and encoding snapshots on request, and reports; [`events`] — SSE.
+//! * [`metrics`] — Prometheus counters; [`config`] — every limit, with its default.
+//!
+//! Threads: the async runtime only parses, routes and streams. Solves run on a rayon pool of
+//! `workers` threads, renders on a separate rayon pool entered from `spawn_blocking`, imports on
+//! tokio's blocking threads (bounded by a semaphore).
+
+pub mod config;
+pub mod error;
+pub mod events;
+pub mod images;
+pub mod job;
+pub mod manager;
+pub mod metrics;
+pub mod routes;
+pub mod solve;
+pub mod store;
+pub mod upload;
+pub mod wire;
+
+pub use config::Config;
+pub use routes::app;
+
+use std::future::{Future, IntoFuture};
+use std::net::SocketAddr;
+use std::sync::{Arc, OnceLock};
+use std::time::Instant;
+use store::{JobStore, MemoryStore};
+use thiserror::Error;
+use tokio::sync::Semaphore;
+use tokio_util::sync::CancellationToken;
+
+/// What the handlers share.
+pub struct AppState {
+    pub config: Arc<Config>,
+    pub store: Arc<dyn JobStore>,
+    pub manager: Arc<manager::Manager>,
+    pub renderer: images::Renderer,
+    pub metrics: Arc<metrics::Metrics>,
+    /// Cancelled when shutdown begins: ends event streams and, through child tokens, every job.
+    pub shutdown: CancellationToken,
+    /// Bounds concurrent imports (parse and mesh) on the blocking threads.
+    pub imports: Semaphore,
+}
+
+pub type Shared = Arc<AppState>;
+
+#[derive(Debug, Error)]
+pub enum ServerError {
+    #[error("invalid configuration: {0}")]
+    Config(String),
+    #[error("cannot listen on {addr}: {source}")]
+    Bind {
+        addr: SocketAddr,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error(transparent)]
+    Io(#[from] std::io::Error),
+}
+
+impl AppState {
+    /// State with an in-memory store.
+    pub fn new(config: Config) -> Result<Shared, ServerError> {
+        let store = Arc::new(MemoryStore::new(config.max_jobs));
+        AppState::with_store(config, store)
+    }
+
+    /// State over any store.
+    pub fn with_store(config: Config, store: Arc<dyn JobStore>) -> Result<Shared, ServerError> {
+        config.validate().map_err(ServerError::Config)?;
+        let config = Arc::new(config);
+        let metrics = Arc::new(metrics::Metrics::new());
+        let shutdown = CancellationToken::new();
+        let manager = manager::Manager::new(config.clone(), store.clone(), metrics.clone(), shutdown.clone())
+            .map_err(ServerError::Config)?;
+        let renderer = images::Renderer::new(&config).map_err(ServerError::Config)?;
+        Ok(Arc::new(AppState {
+            imports: Semaphore::new(config.workers.max(2)),
+            config,
+            store,
+            manager,
+            renderer,
+            metrics,
+            shutdown,
+        }))
+    }
+}
+
+/// A bound listener and the service's state, ready to run.
+pub struct Server {
+    listener: tokio::net::TcpListener,
+    state: Shared,
+}
+
+impl Server {
+    /// Validates `config`, starts the thread pools and binds the listening socket.
+    pub async fn bind(config: Config) -> Result<Server, ServerError> {
+        let addr = config.listen;
+        let state = AppState::new(config)?;
+        let listener =
+            tokio::net::TcpListener::bind(addr).await.map_err(|source| ServerError::Bind { addr, source })?;
+        Ok(Server { listener, state })
+    }
+
+    pub fn local_addr(&self) -> Result<SocketAddr, ServerError> {
+        Ok(self.listener.local_addr()?)
+    }
+
+    pub fn state(&self) -> Shared {
+        self.state.clone()
+    }
+
+    /// Serves until `signal` completes, then shuts down gracefully: new jobs are refused, queued
+    /// and running jobs are cancelled (a solve notices within milliseconds), event streams end,
+    /// in-flight requests finish. Connections still open after `shutdown_timeout` are dropped, so
+    /// this returns within that budget plus a moment.
+    pub async fn run(self, signal: impl Future<Output = ()> + Send + 'static) -> Result<(), ServerError> {
+        let state = self.state;
+        let manager = state.manager.clone();
+        let shutdown = state.shutdown.clone();
+        let budget = state.config.shutdown_timeout;
+        let began: Arc<OnceLock<Instant>> = Arc::new(OnceLock::new());
+        tokio::spawn(manager.clone().sweep_until_shutdown());
+        {
+            let (manager, shutdown, began) = (manager.clone(), shutdown.clone(), began.clone());
+            tokio::spawn(async move {
+                tokio::select! {
+                    _ = signal => {}
+                    // Shutdown begun some other way (a test cancelling the token directly).
+                    _ = shutdown.cancelled() => {}
+                }
+                let _ = began.set(Instant::now());
+                tracing::info!("shutting down: refusing new jobs, cancelling running ones");
+                manager.begin_shutdown();
+            });
+        }
+        let stop_accepting = {
+            let shutdown = shutdown.clone();
+            async move { shutdown.cancelled().await }
+        };
+        let serve = axum::serve(self.listener, app(state.clone())).with_graceful_shutdown(stop_accepting);
+        let mut serve = std::pin::pin!(serve.into_future());
+        let hard_stop = async {
+            shutdown.cancelled().await;
+            tokio::time::sleep(budget).await;
+        };
+        tokio::select! {
+            r = &mut serve => r?,
+            _ = hard_stop => tracing::warn!(?budget, "connections still open after the shutdown budget; dropping them"),
+        }
+        let spent = began.get().map_or(budget, |t| t.elapsed());
+        if tokio::time::timeout(budget.saturating_sub(spent), manager.wait_idle()).await.is_err() {
+            tracing::warn!("jobs still finishing after the shutdown budget");
+        }
+        tracing::info!("stopped");
+        Ok(())
+    }
+}

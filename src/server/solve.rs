@@ -1,0 +1,65 @@
+//! The body of a job, run on the solver thread pool: solve, publishing snapshots as it goes.
+//!
+//! The observer runs after every shot, so it does almost nothing: when a snapshot is due it copies
+//! the solver's state into a fresh [`Snapshot`] and swaps it into a `watch` channel, which never
+//! waits for readers. Nothing here knows about HTTP or the store.
+
+use super::job::Snapshot;
+use crate::pipeline::Prepared;
+use crate::solver::{CancelToken, Observer, Solver, StopReason};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+use tokio::sync::watch;
+
+/// Where snapshots go: the latest one only.
+pub type SnapshotSender = watch::Sender<Option<Arc<Snapshot>>>;
+
+struct Publisher<'a> {
+    out: &'a SnapshotSender,
+    interval: Duration,
+    last: Instant,
+    version: u64,
+}
+
+impl Publisher<'_> {
+    fn take(&mut self, solver: &Solver<'_>, stop: Option<StopReason>) -> Arc<Snapshot> {
+        self.version += 1;
+        self.last = Instant::now();
+        Arc::new(Snapshot {
+            version: self.version,
+            display: solver.display_radiosity(),
+            radiosity: solver.radiosity().to_vec(),
+            progress: solver.progress(),
+            energy: solver.energy(),
+            ambient: solver.ambient(),
+            max_row_sum: solver.max_row_sum(),
+            stop,
+        })
+    }
+
+    fn publish(&mut self, solver: &Solver<'_>) {
+        let snap = self.take(solver, None);
+        // `send_replace` stores the value even when nobody is subscribed, and only swaps a pointer
+        // under the channel's lock.
+        self.out.send_replace(Some(snap));
+    }
+}
+
+impl Observer for Publisher<'_> {
+    fn on_shot(&mut self, solver: &Solver<'_>) {
+        if self.last.elapsed() >= self.interval {
+            self.publish(solver);
+        }
+    }
+}
+
+/// Solves `prepared` until a stop condition or `cancel`, publishing a snapshot at the start and at
+/// most every `interval`; returns the final snapshot (with its stop reason), which is not sent.
+pub fn run(prepared: &Prepared, cancel: &CancelToken, interval: Duration, out: &SnapshotSender) -> Arc<Snapshot> {
+    let mut solver = Solver::new(&prepared.mesh, prepared.settings.solver());
+    let mut publisher = Publisher { out, interval, last: Instant::now(), version: 0 };
+    // The emission-only state (plus the ambient term) is a picture too: publish it at once.
+    publisher.publish(&solver);
+    let stop = solver.run(cancel, &mut publisher);
+    publisher.take(&solver, Some(stop))
+}

@@ -1,0 +1,196 @@
+//! Reading a submission: the media type, the body under its size limit, multipart parts, and the
+//! import and meshing of the scene.
+//!
+//! Three bodies are accepted: a `.glb` (`model/gltf-binary`), a self-contained `.gltf`
+//! (`model/gltf+json`, buffers as `data:` URIs) and `multipart/form-data` with a part named `scene`
+//! (the `.gltf` or `.glb`), any number of file parts that the scene refers to by relative URI (named
+//! by their `filename`, which may contain `/`), and an optional `settings` part of JSON. URIs
+//! resolve only to parts of the same upload ([`MapResolver`]); the URI parser refuses absolute
+//! paths, `..` and every scheme but `data:`, so an upload can never reach the server's files or the
+//! network.
+
+use super::config::Config;
+use super::error::ApiError;
+use super::job::{Fingerprint, SceneSummary};
+use super::wire::SettingsInput;
+use crate::pipeline::{self, JobSettings, Prepared};
+use crate::scene::{self, MapResolver, NoExternal, Resolve};
+use axum::body::{Body, Bytes};
+use axum::extract::{FromRequest, Multipart, Request};
+use axum::http::{header, HeaderMap, StatusCode};
+use futures_util::StreamExt;
+use sha2::{Digest, Sha256};
+use std::time::Instant;
+
+pub const GLB: &str = "model/gltf-binary";
+pub const GLTF: &str = "model/gltf+json";
+pub const MULTIPART: &str = "multipart/form-data";
+/// Most parts in one multipart upload: a Blender export has a `.gltf`, a `.bin` and a handful of
+/// textures; thousands of parts would only be a way to make us work.
+pub const MAX_PARTS: usize = 256;
+
+/// The files a scene may refer to.
+pub enum Files {
+    None,
+    Parts(MapResolver),
+}
+
+impl Files {
+    fn resolver(&self) -> &dyn Resolve {
+        match self {
+            Files::None => &NoExternal,
+            Files::Parts(m) => m,
+        }
+    }
+}
+
+/// A submission, read but not yet parsed as glTF.
+pub struct Upload {
+    /// The scene's name in messages.
+    pub file: String,
+    pub scene: Bytes,
+    pub files: Files,
+    /// Settings from a multipart `settings` part.
+    pub settings: Option<SettingsInput>,
+    /// Identifies the request for `Idempotency-Key`: media type, query, parts and bytes.
+    pub fingerprint: Fingerprint,
+}
+
+/// The media type without parameters, lower-cased.
+fn essence(headers: &HeaderMap) -> String {
+    headers
+        .get(header::CONTENT_TYPE)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.split(';').next())
+        .map(|v| v.trim().to_ascii_lowercase())
+        .unwrap_or_default()
+}
+
+/// Feeds `bytes` to `hash` with a length prefix, so that concatenations cannot collide.
+fn feed(hash: &mut Sha256, bytes: &[u8]) {
+    hash.update((bytes.len() as u64).to_le_bytes());
+    hash.update(bytes);
+}
+
+/// Reads the whole body, refusing it as soon as it passes `limit` bytes.
+async fn read_limited(body: Body, limit: usize) -> Result<Bytes, ApiError> {
+    let mut stream = body.into_data_stream();
+    let mut buf = Vec::new();
+    while let Some(chunk) = stream.next().await {
+        let chunk = chunk.map_err(|e| ApiError::BadRequest(format!("the request body could not be read: {e}")))?;
+        if buf.len() + chunk.len() > limit {
+            return Err(ApiError::BodyTooLarge { limit });
+        }
+        buf.extend_from_slice(&chunk);
+    }
+    Ok(Bytes::from(buf))
+}
+
+/// Reads a submission. `query` is the raw query string (part of the fingerprint).
+pub async fn read(req: Request, query: &str, limit: usize) -> Result<Upload, ApiError> {
+    let kind = essence(req.headers());
+    let declared =
+        req.headers().get(header::CONTENT_LENGTH).and_then(|v| v.to_str().ok()).and_then(|v| v.parse::<u64>().ok());
+    if declared.is_some_and(|n| n > limit as u64) {
+        return Err(ApiError::BodyTooLarge { limit });
+    }
+    let mut hash = Sha256::new();
+    feed(&mut hash, kind.as_bytes());
+    feed(&mut hash, query.as_bytes());
+    let (file, scene, files, settings) = match kind.as_str() {
+        GLB | GLTF => {
+            let body = read_limited(req.into_body(), limit).await?;
+            feed(&mut hash, &body);
+            let name = if kind == GLB { "upload.glb" } else { "upload.gltf" };
+            (name.to_owned(), body, Files::None, None)
+        }
+        MULTIPART => read_multipart(req, &mut hash, limit).await?,
+        "" => return Err(ApiError::UnsupportedMediaType { got: "(none)".into() }),
+        other => return Err(ApiError::UnsupportedMediaType { got: other.to_owned() }),
+    };
+    if scene.is_empty() {
+        return Err(ApiError::Scene(crate::scene::SceneError::Parse { file, reason: "the file is empty".into() }));
+    }
+    Ok(Upload { file, scene, files, settings, fingerprint: hash.finalize().into() })
+}
+
+fn multipart_error(e: axum::extract::multipart::MultipartError, limit: usize) -> ApiError {
+    if e.status() == StatusCode::PAYLOAD_TOO_LARGE {
+        ApiError::BodyTooLarge { limit }
+    } else {
+        ApiError::BadRequest(format!("malformed multipart/form-data body: {}", e.body_text()))
+    }
+}
+
+async fn read_multipart(
+    req: Request,
+    hash: &mut Sha256,
+    limit: usize,
+) -> Result<(String, Bytes, Files, Option<SettingsInput>), ApiError> {
+    let mut form = Multipart::from_request(req, &())
+        .await
+        .map_err(|e| ApiError::BadRequest(format!("malformed multipart/form-data request: {}", e.body_text())))?;
+    let mut scene: Option<(String, Bytes)> = None;
+    let mut settings = None;
+    let mut files = MapResolver::new();
+    let mut names = std::collections::HashSet::new();
+    let mut parts = 0usize;
+    while let Some(field) = form.next_field().await.map_err(|e| multipart_error(e, limit))? {
+        parts += 1;
+        if parts > MAX_PARTS {
+            return Err(ApiError::Unprocessable(format!("the upload has more than {MAX_PARTS} parts")));
+        }
+        let name = field.name().unwrap_or("").to_owned();
+        let file_name = field.file_name().map(str::to_owned);
+        let bytes = field.bytes().await.map_err(|e| multipart_error(e, limit))?;
+        feed(hash, name.as_bytes());
+        feed(hash, file_name.as_deref().unwrap_or("").as_bytes());
+        feed(hash, &bytes);
+        match name.as_str() {
+            "settings" => {
+                let s: SettingsInput = serde_json::from_slice(&bytes).map_err(|e| {
+                    ApiError::Unprocessable(format!("the settings part is not valid settings JSON: {e}"))
+                })?;
+                settings = Some(s);
+            }
+            "scene" => {
+                if scene.is_some() {
+                    return Err(ApiError::Unprocessable("the upload has more than one `scene` part".into()));
+                }
+                scene = Some((file_name.unwrap_or_else(|| "scene".to_owned()), bytes));
+            }
+            _ => {
+                // A referenced file: the name its URI will use is the part's filename.
+                let Some(path) = file_name.filter(|f| !f.is_empty()).or((!name.is_empty()).then_some(name)) else {
+                    return Err(ApiError::Unprocessable("a file part has neither a filename nor a name".into()));
+                };
+                if !names.insert(path.clone()) {
+                    return Err(ApiError::Unprocessable(format!("two parts are named {path:?}")));
+                }
+                files
+                    .insert(&path, bytes.to_vec())
+                    .map_err(|reason| ApiError::Unprocessable(format!("file part {path:?}: {reason}")))?;
+            }
+        }
+    }
+    let Some((file, bytes)) = scene else {
+        return Err(ApiError::Unprocessable(
+            "the multipart upload has no part named `scene` (the .gltf or .glb file)".into(),
+        ));
+    };
+    Ok((file, bytes, Files::Parts(files), settings))
+}
+
+/// Imports and meshes an upload (CPU work: call from a blocking thread). The upload's bytes are
+/// dropped when this returns; only the mesh stays.
+pub fn prepare(upload: Upload, settings: &JobSettings, config: &Config) -> Result<(Prepared, SceneSummary), ApiError> {
+    let Upload { file, scene: bytes, files, .. } = upload;
+    let t = Instant::now();
+    let scene = scene::load_slice(&bytes, files.resolver(), &file, &config.import).map_err(ApiError::Scene)?;
+    let import_seconds = t.elapsed().as_secs_f64();
+    // The scene IR is all meshing needs; the upload is freed before the (larger) mesh is built.
+    drop((bytes, files));
+    let prepared = pipeline::prepare(scene, settings, &config.caps, import_seconds)?;
+    let summary = SceneSummary::of(&prepared, &file);
+    Ok((prepared, summary))
+}
