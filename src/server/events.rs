@@ -94,13 +94,14 @@ pub fn follow(
                 rx.borrow().clone()
             }
         };
-        let mut events = Vec::new();
-        if now.snapshot != last.snapshot || now.progress.shots != last.progress.shots {
-            events.push(progress_event(&now));
-        }
-        if now.state != last.state {
-            events.push(state_event(&now));
-        }
+        // A state event carries the progress too, so one change is one event (ids stay unique).
+        let events = if now.state != last.state {
+            vec![state_event(&now)]
+        } else if now.snapshot != last.snapshot || now.progress.shots != last.progress.shots {
+            vec![progress_event(&now)]
+        } else {
+            Vec::new()
+        };
         st.done |= now.state.is_terminal();
         st.last = Some(now);
         Some((events, st))

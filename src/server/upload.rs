@@ -72,6 +72,27 @@ fn feed(hash: &mut Sha256, bytes: &[u8]) {
     hash.update(bytes);
 }
 
+/// How much of a refused body is still read and thrown away, bytes, and for how long at most.
+/// Closing a connection with unread request bytes makes the kernel reset it, and most clients
+/// then report a broken pipe instead of our 413; reading a little more lets a client that is
+/// slightly over the limit see the answer, while a huge upload just gets its connection closed.
+const DRAIN_BYTES: usize = 8 << 20;
+const DRAIN_TIME: std::time::Duration = std::time::Duration::from_secs(2);
+
+/// Reads and discards up to [`DRAIN_BYTES`] of what is left of a refused body.
+async fn drain(mut stream: axum::body::BodyDataStream) {
+    let mut left = DRAIN_BYTES;
+    let _ = tokio::time::timeout(DRAIN_TIME, async {
+        while let Some(Ok(chunk)) = stream.next().await {
+            if chunk.len() >= left {
+                return;
+            }
+            left -= chunk.len();
+        }
+    })
+    .await;
+}
+
 /// Reads the whole body, refusing it as soon as it passes `limit` bytes.
 async fn read_limited(body: Body, limit: usize) -> Result<Bytes, ApiError> {
     let mut stream = body.into_data_stream();
@@ -79,6 +100,8 @@ async fn read_limited(body: Body, limit: usize) -> Result<Bytes, ApiError> {
     while let Some(chunk) = stream.next().await {
         let chunk = chunk.map_err(|e| ApiError::BadRequest(format!("the request body could not be read: {e}")))?;
         if buf.len() + chunk.len() > limit {
+            drop(buf);
+            drain(stream).await;
             return Err(ApiError::BodyTooLarge { limit });
         }
         buf.extend_from_slice(&chunk);
@@ -92,6 +115,7 @@ pub async fn read(req: Request, query: &str, limit: usize) -> Result<Upload, Api
     let declared =
         req.headers().get(header::CONTENT_LENGTH).and_then(|v| v.to_str().ok()).and_then(|v| v.parse::<u64>().ok());
     if declared.is_some_and(|n| n > limit as u64) {
+        drain(req.into_body().into_data_stream()).await;
         return Err(ApiError::BodyTooLarge { limit });
     }
     let mut hash = Sha256::new();

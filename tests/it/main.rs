@@ -7,3 +7,5 @@ mod common;
 mod hard;
 mod import;
 mod reference;
+mod server;
+mod scratch;
