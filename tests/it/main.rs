@@ -8,4 +8,3 @@ mod hard;
 mod import;
 mod reference;
 mod server;
-mod scratch;
