@@ -8,3 +8,4 @@ mod hard;
 mod import;
 mod reference;
 mod server;
+mod server_container;
