@@ -22,8 +22,9 @@ pub const DEFAULT_RETENTION_SECS: u64 = 3600;
 pub const DEFAULT_MAX_BODY_BYTES: usize = 64 << 20;
 /// Triangles in an uploaded scene as instanced by its nodes.
 pub const DEFAULT_MAX_TRIANGLES: u64 = 2_000_000;
-/// Element budget a job may ask for. Memory is O(elements) (one form-factor row at a time), about
-/// 1 KiB per element with the mesh and two snapshot copies, so 200 000 elements stay near 200 MiB.
+/// Element budget a job may ask for. Memory is O(elements) (one form-factor row at a time):
+/// `hemirad render --elements 200000 --hemicube 32 --max-shots 5` peaks at 88 MB resident, about
+/// 0.4 KiB per element, and a stored job adds two snapshot arrays of 24 bytes per element.
 pub const DEFAULT_MAX_ELEMENTS: usize = 200_000;
 /// Largest image side, pixels, for jobs and re-renders.
 pub const DEFAULT_MAX_IMAGE_SIDE: usize = 4096;
