@@ -107,7 +107,7 @@ impl Cache {
 
 pub struct Renderer {
     pool: Arc<rayon::ThreadPool>,
-    permits: Semaphore,
+    permits: Arc<Semaphore>,
     cache: Mutex<Cache>,
 }
 
@@ -120,7 +120,7 @@ impl Renderer {
             .map_err(|e| format!("cannot start the render threads: {e}"))?;
         Ok(Renderer {
             pool: Arc::new(pool),
-            permits: Semaphore::new(config.render_threads),
+            permits: Arc::new(Semaphore::new(config.render_threads)),
             cache: Mutex::new(Cache {
                 limit: config.image_cache_bytes,
                 bytes: 0,
@@ -135,12 +135,23 @@ impl Renderer {
     }
 
     /// Runs `work` on the render pool from a blocking thread, at most `render_threads` at once.
+    /// The permit travels with the work: a client that hangs up cannot free its slot while its
+    /// render (which cannot be stopped) still runs.
     async fn offload<T: Send + 'static>(&self, work: impl FnOnce() -> T + Send + 'static) -> Result<T, ApiError> {
-        let _permit = self.permits.acquire().await.map_err(|_| ApiError::Internal("render permits closed".into()))?;
-        let pool = self.pool.clone();
-        tokio::task::spawn_blocking(move || pool.install(work))
+        let permit = self
+            .permits
+            .clone()
+            .acquire_owned()
             .await
-            .map_err(|e| ApiError::Internal(format!("a render task failed: {e}")))
+            .map_err(|_| ApiError::Internal("render permits closed".into()))?;
+        let pool = self.pool.clone();
+        tokio::task::spawn_blocking(move || {
+            let out = pool.install(work);
+            drop(permit);
+            out
+        })
+        .await
+        .map_err(|e| ApiError::Internal(format!("a render task failed: {e}")))
     }
 
     /// The encoded image for `view` of `snap`, from the cache or freshly rendered.

@@ -52,7 +52,7 @@ pub struct AppState {
     /// Cancelled when shutdown begins: ends event streams and, through child tokens, every job.
     pub shutdown: CancellationToken,
     /// Bounds concurrent imports (parse and mesh) on the blocking threads.
-    pub imports: Semaphore,
+    pub imports: Arc<Semaphore>,
 }
 
 pub type Shared = Arc<AppState>;
@@ -88,7 +88,7 @@ impl AppState {
             .map_err(ServerError::Config)?;
         let renderer = images::Renderer::new(&config).map_err(ServerError::Config)?;
         Ok(Arc::new(AppState {
-            imports: Semaphore::new(config.workers.max(2)),
+            imports: Arc::new(Semaphore::new(config.workers.max(2))),
             config,
             store,
             manager,

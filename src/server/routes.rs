@@ -232,14 +232,19 @@ async fn submit(State(st): State<Shared>, req: Request) -> Result<Response, ApiE
         .resolve(&st.config.caps, st.config.max_solve_time)?;
     let fingerprint = up.fingerprint;
 
-    let permit = st.imports.acquire().await.map_err(|_| ApiError::Internal("import permits closed".into()))?;
+    // The permit goes with the work, which cannot be stopped once started: a client that hangs
+    // up does not free its slot early.
+    let permit =
+        st.imports.clone().acquire_owned().await.map_err(|_| ApiError::Internal("import permits closed".into()))?;
     let config = st.config.clone();
     let job_settings = settings.clone();
-    let prepared = tokio::task::spawn_blocking(move || upload::prepare(up, &job_settings, &config))
-        .await
-        .map_err(|e| ApiError::Internal(format!("import or meshing panicked: {e}")))??;
-    drop(permit);
-    let (prepared, summary) = prepared;
+    let (prepared, summary) = tokio::task::spawn_blocking(move || {
+        let out = upload::prepare(up, &job_settings, &config);
+        drop(permit);
+        out
+    })
+    .await
+    .map_err(|e| ApiError::Internal(format!("import or meshing panicked: {e}")))??;
 
     if dry_run {
         let view = DryRunView {

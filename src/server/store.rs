@@ -176,3 +176,73 @@ impl JobStore for MemoryStore {
         due
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::pipeline::{self, Caps, JobSettings};
+    use crate::scene::{self, ImportLimits, NoExternal};
+    use crate::server::job::{JobState, SceneSummary};
+    use std::time::Duration;
+
+    fn model() -> Arc<Prepared> {
+        let scene =
+            scene::load_slice(crate::DEFAULT_SCENE, &NoExternal, "cornell.gltf", &ImportLimits::default()).unwrap();
+        let settings = JobSettings { elements: 50, ..JobSettings::default() };
+        Arc::new(pipeline::prepare(scene, &settings, &Caps::default(), 0.0).unwrap())
+    }
+
+    fn record(m: &Prepared, key: Option<&str>) -> JobRecord {
+        let mut r = JobRecord::new(m.settings.clone(), SceneSummary::of(m, "cornell.gltf"), Duration::from_secs(60));
+        r.idempotency = key.map(|k| (k.to_owned(), [7; 32]));
+        r
+    }
+
+    fn finish(store: &MemoryStore, id: JobId, at: SystemTime) {
+        store.update(id, &mut |r| {
+            r.state = JobState::Converged;
+            r.finished = Some(at);
+            r.expires = Some(at + r.retention);
+        });
+    }
+
+    #[test]
+    fn full_stores_evict_the_first_finished_job_and_refuse_when_none_is() {
+        let m = model();
+        let store = MemoryStore::new(2);
+        let a = store.insert(record(&m, None), m.clone()).unwrap().id;
+        let b = store.insert(record(&m, Some("k")), m.clone()).unwrap().id;
+        let e = store.insert(record(&m, None), m.clone()).unwrap_err();
+        assert_eq!(e, InsertError::Full { capacity: 2 });
+        let now = SystemTime::now();
+        finish(&store, b, now);
+        finish(&store, a, now + Duration::from_secs(1));
+        let c = store.insert(record(&m, None), m.clone()).unwrap().id;
+        assert!(store.get(b).is_none(), "b finished first and goes first");
+        assert!(store.by_idempotency_key("k").is_none(), "its key goes with it");
+        assert_eq!(store.list().iter().map(|r| r.id).collect::<Vec<_>>(), vec![a, c]);
+    }
+
+    #[test]
+    fn keys_are_unique_revisions_grow_and_expiry_removes_jobs() {
+        let m = model();
+        let store = MemoryStore::new(8);
+        let a = store.insert(record(&m, Some("k")), m.clone()).unwrap();
+        assert_eq!(a.revision, 0);
+        match store.insert(record(&m, Some("k")), m.clone()) {
+            Err(InsertError::KeyTaken { existing, fingerprint }) => {
+                assert_eq!(existing, a.id);
+                assert_eq!(fingerprint, [7; 32]);
+            }
+            other => panic!("{other:?}"),
+        }
+        let r = store.update(a.id, &mut |r| r.snapshot = 3).unwrap();
+        assert_eq!((r.revision, r.snapshot), (1, 3));
+        let now = SystemTime::now();
+        finish(&store, a.id, now);
+        assert!(store.expire(now).is_empty(), "not before its retention");
+        assert_eq!(store.expire(now + Duration::from_secs(61)), vec![a.id]);
+        assert!(store.get(a.id).is_none() && store.model(a.id).is_none());
+        assert!(store.by_idempotency_key("k").is_none());
+    }
+}

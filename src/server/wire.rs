@@ -112,7 +112,6 @@ impl SettingsInput {
     /// The settings in force: the CLI's defaults where nothing was given, validated against the
     /// server's caps. A job without a time limit gets `max_solve` as its limit.
     pub fn resolve(&self, caps: &Caps, max_solve: Duration) -> Result<JobSettings, SettingsError> {
-        let d = JobSettings::default();
         let max_secs = max_solve.as_secs_f64();
         let time_limit = match self.time_limit {
             None => max_secs,
@@ -124,21 +123,20 @@ impl SettingsInput {
             }
             Some(t) => t,
         };
-        let s = JobSettings {
-            width: self.width.or(d.width),
-            height: self.height.or(d.height),
-            elements: self.elements.unwrap_or(d.elements),
-            patch_elements: self.patch_elements.unwrap_or(d.patch_elements),
-            hemicube: self.hemicube.unwrap_or(d.hemicube),
-            threshold: self.threshold.unwrap_or(d.threshold),
-            max_shots: self.max_shots.or(d.max_shots),
-            time_limit: Some(time_limit),
-            camera: self.camera.or(d.camera),
-            supersample: self.supersample.unwrap_or(d.supersample),
-            exposure: self.exposure.map_or(d.exposure, |e| e.0),
-            tonemap: self.tonemap.map_or(d.tonemap, ToneMap::from),
-            ..d
-        };
+        // Field by field over the defaults, so settings the API does not expose keep theirs.
+        let mut s = JobSettings::default();
+        s.width = self.width.or(s.width);
+        s.height = self.height.or(s.height);
+        s.elements = self.elements.unwrap_or(s.elements);
+        s.patch_elements = self.patch_elements.unwrap_or(s.patch_elements);
+        s.hemicube = self.hemicube.unwrap_or(s.hemicube);
+        s.threshold = self.threshold.unwrap_or(s.threshold);
+        s.max_shots = self.max_shots.or(s.max_shots);
+        s.time_limit = Some(time_limit);
+        s.camera = self.camera.or(s.camera);
+        s.supersample = self.supersample.unwrap_or(s.supersample);
+        s.exposure = self.exposure.map_or(s.exposure, |e| e.0);
+        s.tonemap = self.tonemap.map_or(s.tonemap, ToneMap::from);
         s.validate(caps)?;
         Ok(s)
     }
