@@ -485,9 +485,9 @@ fn cornell_as_gltf_glb_and_multipart_converges_to_the_clis_images() {
     let cli_png = decode_png(&std::fs::read(&png_path).unwrap());
 
     for id in &ids {
-        let t = Instant::now();
         let j = wait_for(&s, id, "finished", |j| j["finished_at"].is_string());
-        eprintln!("job {id}: {} in {:.2} s after submission", j["state"], t.elapsed().as_secs_f64());
+        let p = &j["progress"];
+        eprintln!("job {id}: {} after {} shots, {:.3} s of solving", j["state"], p["shots"], p["elapsed_seconds"]);
         assert_eq!(j["state"], "converged", "{j}");
         assert_eq!(j["stop_reason"], "converged");
         assert!(j["progress"]["unshot_fraction"].as_f64().unwrap() <= 0.01);
