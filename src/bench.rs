@@ -196,6 +196,9 @@ pub struct Case {
     pub threshold: f64,
     /// Instead of a threshold, stop after this many shots (for cost-per-shot scaling).
     pub max_shots: Option<u64>,
+    /// Random hemicube rotation and eye placement.
+    pub randomize: bool,
+    pub form_factors: crate::solver::FormFactors,
 }
 
 /// The state of a run as it passes an unshot fraction.
@@ -253,6 +256,9 @@ pub fn run(case: &Case, scene: &Scene) -> Run {
         threshold: case.threshold,
         max_shots: case.max_shots,
         time_limit: None,
+        randomize: case.randomize,
+        seed: 0,
+        form_factors: case.form_factors,
     };
     let mut solver = Solver::new(&mesh, settings);
     let marks: Vec<f64> = CHECKPOINTS.iter().copied().filter(|&m| m > case.threshold * (1.0 + 1e-9)).collect();
@@ -373,7 +379,16 @@ mod tests {
     #[test]
     fn analytic_cases_have_small_errors_at_modest_settings() {
         for scene in [CaseScene::Parallel, CaseScene::Perpendicular, CaseScene::Box] {
-            let case = Case { scene, elements: 800, patch_elements: 1, hemicube: 64, threshold: 1e-4, max_shots: None };
+            let case = Case {
+                scene,
+                elements: 800,
+                patch_elements: 1,
+                hemicube: 64,
+                threshold: 1e-4,
+                max_shots: None,
+                randomize: true,
+                form_factors: crate::solver::FormFactors::Hybrid,
+            };
             let r = run(&case, &scene.build());
             let last = r.checkpoints.last().unwrap();
             let e = analytic_errors(scene, &r.mesh, &last.radiosity);

@@ -18,6 +18,7 @@
 //! Units: radiance `L` (W·m⁻²·sr⁻¹) is what glTF emission and image pixels hold; radiosity `B = πL`
 //! (W/m²) is what the solver moves; power `Φ = B·A` (W) is what it conserves. See [`color`].
 
+pub mod adaptive;
 pub mod analytic;
 pub mod bench;
 pub mod color;

@@ -10,7 +10,7 @@ use crate::mesh::{Mesh, MeshSettings};
 use crate::output::{Display, Exposure, ToneMap};
 use crate::render::{self, LinearImage, RenderSettings};
 use crate::scene::{Camera, Scene, SceneError};
-use crate::solver::{SolverSettings, DEFAULT_HEMICUBE, DEFAULT_THRESHOLD};
+use crate::solver::{FormFactors, SolverSettings, DEFAULT_HEMICUBE, DEFAULT_THRESHOLD};
 use std::time::{Duration, Instant};
 use thiserror::Error;
 
@@ -36,6 +36,12 @@ pub struct JobSettings {
     pub supersample: usize,
     pub exposure: Exposure,
     pub tonemap: ToneMap,
+    /// Random hemicube rotation and eye placement per shot (seeded).
+    pub randomize: bool,
+    pub seed: u64,
+    pub form_factors: FormFactors,
+    /// Refine where the direct light changes sharply instead of meshing uniformly.
+    pub adaptive: bool,
 }
 
 impl Default for JobSettings {
@@ -53,6 +59,10 @@ impl Default for JobSettings {
             supersample: render::DEFAULT_SUPERSAMPLE,
             exposure: Exposure::Auto,
             tonemap: ToneMap::Aces,
+            randomize: true,
+            seed: 0,
+            form_factors: FormFactors::Hybrid,
+            adaptive: false,
         }
     }
 }
@@ -129,6 +139,9 @@ impl JobSettings {
             threshold: self.threshold,
             max_shots: self.max_shots,
             time_limit: self.time_limit.map(Duration::from_secs_f64),
+            randomize: self.randomize,
+            seed: self.seed,
+            form_factors: self.form_factors,
         }
     }
 
@@ -204,10 +217,18 @@ pub fn prepare(
         });
     }
     let t = Instant::now();
-    let mesh = Mesh::build(
-        &scene,
-        &MeshSettings { max_elements: settings.elements, elements_per_patch: settings.patch_elements },
-    );
+    let mesh_settings = MeshSettings { max_elements: settings.elements, elements_per_patch: settings.patch_elements };
+    let mesh = if settings.adaptive {
+        crate::adaptive::build(
+            &scene,
+            &mesh_settings,
+            &settings.solver(),
+            &crate::adaptive::AdaptiveSettings::default(),
+        )
+        .0
+    } else {
+        Mesh::build(&scene, &mesh_settings)
+    };
     let mesh_seconds = t.elapsed().as_secs_f64();
     if mesh.elements.is_empty() {
         let why = if scene.stats.triangles == 0 {

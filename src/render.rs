@@ -4,8 +4,9 @@
 //! ([`Mesh::group_means`]) and interpolated across the element (Gouraud, perspective-correct). The
 //! displayed quantity is radiance `L = B/π` (a Lambertian surface looks the same from every
 //! direction), so a pixel here is directly comparable with a path tracer's. Each pixel is the
-//! average over its square footprint, estimated on a regular `s × s` grid of samples — the same
-//! quantity as a box-filtered path-traced pixel. Alpha is the fraction of the footprint covered.
+//! average over its square footprint, estimated from `s × s` samples (one per cell of a regular
+//! grid, in an n-rooks arrangement, [`sample_offsets`]) — the same quantity as a box-filtered
+//! path-traced pixel. Alpha is the fraction of the footprint covered.
 //!
 //! Single-sided faces seen from behind are culled, as glTF specifies for `doubleSided: false`.
 //! The image is rendered in horizontal bands, in parallel, so memory stays bounded at any size.
@@ -52,21 +53,37 @@ struct ScreenTri {
     color: [[f32; 3]; 3],
 }
 
+/// Sample positions inside a pixel for `s × s` supersampling: a regular grid's cells, each sample
+/// shifted within its cell so that all `s²` samples have distinct x and distinct y offsets (the
+/// "n-rooks" lattice of correlated multi-jittering, without the randomness). A straight edge along
+/// either axis then splits the samples in steps of 1/s² of the pixel rather than 1/s, which is what
+/// decides the error of pixels on the light's (nearly axis-aligned) edges.
+pub fn sample_offsets(s: usize) -> Vec<(f32, f32)> {
+    let n = s as f32;
+    let mut out = Vec::with_capacity(s * s);
+    for j in 0..s {
+        for i in 0..s {
+            out.push(((i as f32 + (j as f32 + 0.5) / n) / n, (j as f32 + (i as f32 + 0.5) / n) / n));
+        }
+    }
+    out
+}
+
 /// Renders `radiosity` (one value per element, W/m²) on `mesh` as seen by `camera`.
 pub fn render(mesh: &Mesh, radiosity: &[Rgb], camera: &Camera, settings: &RenderSettings) -> LinearImage {
     let (w, h, s) = (settings.width, settings.height, settings.supersample.max(1));
-    let (sw, sh) = (w * s, h * s);
     let corner = mesh.group_means(radiosity);
     let radiance: Vec<[f32; 3]> = corner.iter().map(|b| (*b / PI).to_f32()).collect();
 
     let view = View::new(camera, w as f64 / h as f64);
+    // Projected at pixel centres; each sample pass shifts the vertices by its offset.
     let vp = Viewport {
-        sx: sw as f32 * 0.5,
-        cx: sw as f32 * 0.5,
-        sy: -(sh as f32) * 0.5,
-        cy: sh as f32 * 0.5,
-        width: sw,
-        height: sh,
+        sx: w as f32 * 0.5,
+        cx: w as f32 * 0.5,
+        sy: -(h as f32) * 0.5,
+        cy: h as f32 * 0.5,
+        width: w,
+        height: h,
         perspective: view.perspective,
     };
     let planes = [
@@ -110,69 +127,74 @@ pub fn render(mesh: &Mesh, radiosity: &[Rgb], camera: &Camera, settings: &Render
         });
     }
 
-    // Bin triangles by band of sample rows.
-    let band_samples = BAND_ROWS * s;
-    let bands = sh.div_ceil(band_samples);
+    // Bin triangles by band of rows (a sample offset moves a vertex by less than a pixel).
+    let bands = h.div_ceil(BAND_ROWS);
     let mut bins: Vec<Vec<u32>> = vec![Vec::new(); bands];
     for (i, t) in tris.iter().enumerate() {
-        let y0 = t.v.iter().map(|v| v.y).fold(f32::INFINITY, f32::min).max(0.0);
-        let y1 = t.v.iter().map(|v| v.y).fold(f32::NEG_INFINITY, f32::max).min(sh as f32);
+        let y0 = t.v.iter().map(|v| v.y).fold(f32::INFINITY, f32::min).max(0.0) - 1.0;
+        let y1 = t.v.iter().map(|v| v.y).fold(f32::NEG_INFINITY, f32::max).min(h as f32) + 1.0;
         // Off screen vertically (or NaN).
         if y0.partial_cmp(&y1).is_none_or(|o| o == std::cmp::Ordering::Greater) {
             continue;
         }
-        let b0 = (y0 as usize / band_samples).min(bands - 1);
-        let b1 = (y1 as usize / band_samples).min(bands - 1);
+        let b0 = (y0.max(0.0) as usize / BAND_ROWS).min(bands - 1);
+        let b1 = (y1.max(0.0) as usize / BAND_ROWS).min(bands - 1);
         for bin in &mut bins[b0..=b1] {
             bin.push(i as u32);
         }
     }
 
+    let offsets = sample_offsets(s);
     let mut pixels = vec![[0.0f32; 4]; w * h];
     pixels.par_chunks_mut(BAND_ROWS * w).zip(bins.par_iter()).enumerate().for_each(|(band, (out, bin))| {
-        let row0 = band * band_samples;
-        let rows = row0..(row0 + band_samples).min(sh);
-        let n = rows.len() * sw;
+        let row0 = band * BAND_ROWS;
+        let rows = row0..(row0 + BAND_ROWS).min(h);
+        let n = rows.len() * w;
         let mut depth = vec![f32::NEG_INFINITY; n];
         let mut color = vec![[0.0f32; 3]; n];
-        for &ti in bin {
-            let t = &tris[ti as usize];
-            raster::fill(&t.v, sw, rows.clone(), |fr| {
-                let i = (fr.y - row0) * sw + fr.x;
-                if fr.z > depth[i] {
-                    depth[i] = fr.z;
-                    // Perspective-correct weights: λ_k / w_k, renormalised.
-                    let q = [fr.lambda[0] * t.v[0].inv_w, fr.lambda[1] * t.v[1].inv_w, fr.lambda[2] * t.v[2].inv_w];
-                    let sum = q[0] + q[1] + q[2];
-                    let mut c = [0.0f32; 3];
-                    if sum > 0.0 {
-                        for (qk, corner) in q.iter().zip(&t.color) {
-                            for (ci, cc) in c.iter_mut().zip(corner) {
-                                *ci += qk / sum * cc;
+        let mut acc = vec![[0.0f32; 4]; n];
+        for &(ox, oy) in &offsets {
+            depth.fill(f32::NEG_INFINITY);
+            // The rasteriser samples at pixel centres: move the image so they land on (ox, oy).
+            let (dx, dy) = (0.5 - ox, 0.5 - oy);
+            for &ti in bin {
+                let t = &tris[ti as usize];
+                let v = t.v.map(|mut v| {
+                    v.x += dx;
+                    v.y += dy;
+                    v
+                });
+                raster::fill(&v, w, rows.clone(), |fr| {
+                    let i = (fr.y - row0) * w + fr.x;
+                    if fr.z > depth[i] {
+                        depth[i] = fr.z;
+                        // Perspective-correct weights: λ_k / w_k, renormalised.
+                        let q = [fr.lambda[0] * v[0].inv_w, fr.lambda[1] * v[1].inv_w, fr.lambda[2] * v[2].inv_w];
+                        let sum = q[0] + q[1] + q[2];
+                        let mut c = [0.0f32; 3];
+                        if sum > 0.0 {
+                            for (qk, corner) in q.iter().zip(&t.color) {
+                                for (ci, cc) in c.iter_mut().zip(corner) {
+                                    *ci += qk / sum * cc;
+                                }
                             }
                         }
+                        color[i] = c;
                     }
-                    color[i] = c;
-                }
-            });
-        }
-        let inv = 1.0 / (s * s) as f32;
-        for (py, out_row) in out.chunks_mut(w).enumerate() {
-            for (px, o) in out_row.iter_mut().enumerate() {
-                let mut acc = [0.0f32; 4];
-                for sy in 0..s {
-                    for sx in 0..s {
-                        let i = (py * s + sy) * sw + px * s + sx;
-                        if depth[i] > f32::NEG_INFINITY {
-                            acc[0] += color[i][0];
-                            acc[1] += color[i][1];
-                            acc[2] += color[i][2];
-                            acc[3] += 1.0;
-                        }
-                    }
-                }
-                *o = acc.map(|a| a * inv);
+                });
             }
+            for ((a, d), c) in acc.iter_mut().zip(&depth).zip(&color) {
+                if *d > f32::NEG_INFINITY {
+                    a[0] += c[0];
+                    a[1] += c[1];
+                    a[2] += c[2];
+                    a[3] += 1.0;
+                }
+            }
+        }
+        let inv = 1.0 / offsets.len() as f32;
+        for (o, a) in out.iter_mut().zip(&acc) {
+            *o = a.map(|x| x * inv);
         }
     });
     LinearImage { width: w, height: h, pixels }

@@ -25,6 +25,7 @@
 use crate::color::Rgb;
 use crate::hemicube::{Coverage, Hemicube, Interrupted, OCCLUDER};
 use crate::mesh::{Mesh, NO_ELEMENT};
+use crate::visibility::Visibility;
 use glam::{DVec3, Vec3};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
@@ -53,12 +54,80 @@ pub struct SolverSettings {
     pub threshold: f64,
     pub max_shots: Option<u64>,
     pub time_limit: Option<Duration>,
+    /// Turn each shot's hemicube by a random angle about the normal and move its eye to a random
+    /// point of the shooter (seeded), so aliasing turns into noise that averages out over shots
+    /// instead of lining up into patterns (RADIOSITY.md §1.6). Off: every shot looks from the
+    /// shooter's centroid in a fixed frame.
+    pub randomize: bool,
+    /// Seed of the rotations and eye positions; the same seed gives the same result.
+    pub seed: u64,
+    /// How a shot's form factors are computed.
+    pub form_factors: FormFactors,
 }
+
+/// Form factor methods (`--form-factors`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum FormFactors {
+    /// One hemicube per shot, at a point of the shooter.
+    Hemicube,
+    /// The hemicube, except for receivers near the shooter (closer than [`NEAR_FIELD`] times the
+    /// larger of their sizes): those get the exact factor from their centroid to the shooter's
+    /// polygon (Lambert's contour integral) times a ray-cast visibility fraction, through
+    /// reciprocity (Baum, Rushmeier & Winget 1989; Wallace, Elmquist & Haines 1989).
+    Hybrid,
+    /// Every receiver as `Hybrid` treats near ones: no hemicube at all.
+    Raycast,
+}
+
+impl FormFactors {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            FormFactors::Hemicube => "hemicube",
+            FormFactors::Hybrid => "hybrid",
+            FormFactors::Raycast => "raycast",
+        }
+    }
+}
+
+/// Receivers within this many shooter (or receiver) sizes of the shooter's centre are treated as
+/// near field by [`FormFactors::Hybrid`]: there the one-point hemicube is off by tens of per cent
+/// (RADIOSITY.md §1.5: a 0.1 × 0.1 element touching a unit shooter's edge gets 0.122 instead of
+/// 0.461), while two sizes away the point-source error is a few per cent and falls as 1/d².
+pub const NEAR_FIELD: f64 = 2.0;
 
 impl Default for SolverSettings {
     fn default() -> Self {
-        SolverSettings { hemicube: DEFAULT_HEMICUBE, threshold: DEFAULT_THRESHOLD, max_shots: None, time_limit: None }
+        SolverSettings {
+            hemicube: DEFAULT_HEMICUBE,
+            threshold: DEFAULT_THRESHOLD,
+            max_shots: None,
+            time_limit: None,
+            randomize: true,
+            seed: 0,
+            form_factors: FormFactors::Hybrid,
+        }
     }
+}
+
+/// Eyes are placed in the shooter's triangle shrunk by this factor about its centroid, keeping them
+/// well clear of neighbouring walls (an eye nearer a wall than the near plane would see through it).
+const JITTER_SHRINK: f64 = 0.8;
+
+/// SplitMix64 (Steele, Lea & Flood 2014): a well-mixed 64-bit hash for seeding per-shot randomness.
+fn splitmix64(mut x: u64) -> u64 {
+    x = x.wrapping_add(0x9E37_79B9_7F4A_7C15);
+    x = (x ^ (x >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    x = (x ^ (x >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    x ^ (x >> 31)
+}
+
+/// Three uniform numbers in [0, 1) for shot `shot` under `seed`.
+fn shot_randoms(seed: u64, shot: u64) -> [f64; 3] {
+    let mut h = splitmix64(seed ^ splitmix64(shot));
+    [0, 1, 2].map(|_| {
+        h = splitmix64(h);
+        (h >> 11) as f64 / (1u64 << 53) as f64
+    })
 }
 
 /// Why the loop ended.
@@ -147,6 +216,16 @@ pub struct Solver<'m> {
     tris: Vec<[u32; 3]>,
     ids: Vec<u32>,
     shots: u64,
+    /// Times each patch has shot.
+    patch_shots: Vec<u32>,
+    /// Ray casting for near-field factors (built when the method needs it).
+    visibility: Option<Visibility>,
+    /// Per-shot scratch: the row as (element, F), and near-field replacements by element.
+    row: Vec<(u32, f64)>,
+    near: Vec<f64>,
+    near_list: Vec<u32>,
+    /// Per-shot scratch: the shooting patch's lit elements (centroid, normal, corners, radiosity).
+    sources: Vec<(DVec3, DVec3, [DVec3; 3], f64)>,
     energy: Energy,
     /// Σ shot power that landed on elements, and Σ shot power (channel sums), for the ambient term.
     landed_scalar: f64,
@@ -189,6 +268,7 @@ impl<'m> Solver<'m> {
         } else {
             Rgb::ZERO
         };
+        let needs_rays = settings.form_factors != FormFactors::Hemicube;
         Solver {
             mesh,
             hemicube: Hemicube::new(settings.hemicube, n),
@@ -199,6 +279,12 @@ impl<'m> Solver<'m> {
             tris: mesh.faces.iter().map(|f| f.v).collect(),
             ids: vec![0; mesh.faces.len()],
             shots: 0,
+            patch_shots: vec![0; mesh.patches.len()],
+            visibility: needs_rays.then(|| Visibility::new(mesh)),
+            row: Vec::new(),
+            near: vec![-1.0; n],
+            near_list: Vec::new(),
+            sources: Vec::new(),
             energy: Energy { emitted, unshot: emitted, ..Energy::default() },
             landed_scalar: 0.0,
             shot_scalar: 0.0,
@@ -316,14 +402,17 @@ impl<'m> Solver<'m> {
     /// `self.hemicube.drain`.
     fn compute_row(
         &mut self,
-        centroid: DVec3,
+        point: DVec3,
         normal: DVec3,
         size: f64,
+        turn: f64,
         interrupted: &(dyn Fn() -> bool + Sync),
     ) -> Result<Coverage, Interrupted> {
         let mesh = self.mesh;
-        let eye = centroid + normal * (EYE_LIFT * size);
-        let (tx, ty) = normal.any_orthonormal_pair();
+        let eye = point + normal * (EYE_LIFT * size);
+        let (ux, uy) = normal.any_orthonormal_pair();
+        let (sin, cos) = turn.sin_cos();
+        let (tx, ty) = (ux * cos + uy * sin, uy * cos - ux * sin);
         for (l, p) in self.local.iter_mut().zip(&mesh.positions) {
             let d: DVec3 = *p - eye;
             *l = Vec3::new(d.dot(tx) as f32, d.dot(ty) as f32, d.dot(normal) as f32);
@@ -341,7 +430,7 @@ impl<'m> Solver<'m> {
     pub fn form_factors(&mut self, i: usize) -> (Vec<(usize, f64)>, Coverage) {
         let el = self.mesh.elements[i];
         // Never interrupted, so never an error.
-        let cov = self.compute_row(el.centroid, el.normal, el.area.sqrt(), &|| false).unwrap_or_default();
+        let cov = self.compute_row(el.centroid, el.normal, el.area.sqrt(), 0.0, &|| false).unwrap_or_default();
         let mut out = Vec::new();
         self.hemicube.drain(|j, f| out.push((j, f)));
         out.sort_unstable_by_key(|e| e.0);
@@ -351,19 +440,41 @@ impl<'m> Solver<'m> {
     /// One shot from patch `i`. On interruption nothing is changed.
     pub fn shoot(&mut self, i: usize, interrupted: &(dyn Fn() -> bool + Sync)) -> Result<Coverage, Interrupted> {
         let patch = self.mesh.patches[i];
-        let cov = self.compute_row(patch.centroid, patch.normal, patch.area.sqrt(), interrupted)?;
+        let [a, b, t] = shot_randoms(self.settings.seed, self.shots);
+        let (point, turn) = if self.settings.randomize {
+            // A patch's first shot (usually its strongest) looks from its power centre, the midpoint
+            // rule; later shots from a point drawn by power, averaging the one-point error down.
+            let eye = if self.patch_shots[i] == 0 { self.power_centroid(i) } else { self.power_sample(i, [a, b, t]) };
+            (eye, t * std::f64::consts::TAU)
+        } else {
+            (self.power_centroid(i), 0.0)
+        };
         let mesh = self.mesh;
+        let mut cov = match self.settings.form_factors {
+            FormFactors::Raycast => {
+                if interrupted() {
+                    return Err(Interrupted);
+                }
+                Coverage::default()
+            }
+            _ => self.compute_row(point, patch.normal, patch.area.sqrt(), turn, interrupted)?,
+        };
+        self.row.clear();
+        let row = &mut self.row;
+        self.hemicube.drain(|j, f| row.push((j as u32, f)));
+        if self.settings.form_factors != FormFactors::Hemicube {
+            cov = self.replace_near_field(i, point + patch.normal * (EYE_LIFT * patch.area.sqrt()), cov);
+        }
         let shot = self.unshot[i];
         self.unshot[i] = Rgb::ZERO;
         let mut reflected = Rgb::ZERO;
-        let (radiosity, unshot) = (&mut self.radiosity, &mut self.unshot);
-        self.hemicube.drain(|j, f| {
-            let recv = &mesh.elements[j];
+        for &(j, f) in &self.row {
+            let recv = &mesh.elements[j as usize];
             let gained = recv.reflectance * shot * f;
-            radiosity[j] += gained / recv.area;
-            unshot[recv.patch as usize] += gained;
+            self.radiosity[j as usize] += gained / recv.area;
+            self.unshot[recv.patch as usize] += gained;
             reflected += gained;
-        });
+        }
 
         let landed = shot * cov.elements;
         self.energy.shot += shot;
@@ -375,7 +486,171 @@ impl<'m> Solver<'m> {
         self.shot_scalar += shot.sum();
         self.max_row_sum = self.max_row_sum.max(cov.elements);
         self.shots += 1;
+        self.patch_shots[i] += 1;
         Ok(cov)
+    }
+
+    /// Where patch `i`'s power comes from: the centroid of its elements weighted by the power they
+    /// have received (radiosity × area). A patch partly under a block holds no power under it, so it
+    /// must not shoot from there (its hemicube would see only the block's inside and lose the shot).
+    /// Falls back to the area centroid while nothing has been received.
+    fn power_centroid(&self, i: usize) -> DVec3 {
+        let mesh = self.mesh;
+        let p = &mesh.patches[i];
+        let mut sum = DVec3::ZERO;
+        let mut weight = 0.0;
+        for &e in &mesh.patch_elements[p.first as usize..(p.first + p.count) as usize] {
+            let el = &mesh.elements[e as usize];
+            let w = self.radiosity[e as usize].sum() * el.area;
+            sum += el.centroid * w;
+            weight += w;
+        }
+        if weight > 0.0 {
+            sum / weight
+        } else {
+            p.centroid
+        }
+    }
+
+    /// A random point of patch `i`: an element drawn with probability ∝ its power, then a point of
+    /// that element's inner part (shrunk about its centroid, so no eye sits on a wall's foot).
+    fn power_sample(&self, i: usize, r: [f64; 3]) -> DVec3 {
+        let mesh = self.mesh;
+        let p = &mesh.patches[i];
+        let members = &mesh.patch_elements[p.first as usize..(p.first + p.count) as usize];
+        let power = |e: u32| self.radiosity[e as usize].sum() * mesh.elements[e as usize].area;
+        let total: f64 = members.iter().map(|&e| power(e)).sum();
+        // Nothing received yet (or NaN): the area centroid.
+        let has_power = total > 0.0;
+        if !has_power {
+            return p.centroid;
+        }
+        // r[2] also sets the rotation; reuse its low bits for the element choice.
+        let mut pick = (r[2] * 1024.0).fract() * total;
+        let mut chosen = members[members.len() - 1];
+        for &e in members {
+            pick -= power(e);
+            if pick <= 0.0 {
+                chosen = e;
+                break;
+            }
+        }
+        let el = &mesh.elements[chosen as usize];
+        let f = &mesh.faces[el.face as usize];
+        let [p0, p1, p2] = f.v.map(|v| mesh.positions[v as usize]);
+        let (a, b) = if r[0] + r[1] > 1.0 { (1.0 - r[0], 1.0 - r[1]) } else { (r[0], r[1]) };
+        let q = p0 + (p1 - p0) * a + (p2 - p0) * b;
+        el.centroid + (q - el.centroid) * JITTER_SHRINK
+    }
+
+    /// Replaces the row's near-field entries (all entries for [`FormFactors::Raycast`]) by exact
+    /// point-to-polygon factors times ray-cast visibility, through reciprocity
+    /// `F_Pj = F_jP A_j / A_P`, and keeps the row's total within what the hemicube saw landing on
+    /// elements (so no energy is created). Returns the updated coverage.
+    fn replace_near_field(&mut self, i: usize, eye: DVec3, mut cov: Coverage) -> Coverage {
+        let mesh = self.mesh;
+        let Some(vis) = &self.visibility else { return cov };
+        let patch = &mesh.patches[i];
+        let size_p = patch.area.sqrt();
+        let all = self.settings.form_factors == FormFactors::Raycast;
+        // The patch's power is spread over its elements as their received power is; each lit
+        // element is a source of its own for the exact near-field transfer.
+        let members = &mesh.patch_elements[patch.first as usize..(patch.first + patch.count) as usize];
+        self.sources.clear();
+        let mut total = 0.0;
+        for &e in members {
+            let el = &mesh.elements[e as usize];
+            let w = self.radiosity[e as usize].sum() * el.area;
+            if w > 0.0 {
+                let f = &mesh.faces[el.face as usize];
+                let mut corners = f.v.map(|v| mesh.positions[v as usize]);
+                if el.side == crate::mesh::Side::Back {
+                    corners.swap(1, 2);
+                }
+                self.sources.push((el.centroid, el.normal, corners, w / el.area));
+                total += w;
+            }
+        }
+        if total <= 0.0 {
+            return cov;
+        }
+        self.near_list.clear();
+        for (j, e) in mesh.elements.iter().enumerate() {
+            if e.patch as usize == i || mesh.buried.get(j).copied().unwrap_or(false) {
+                continue;
+            }
+            let d = e.centroid - patch.centroid;
+            if d.length_squared() > (NEAR_FIELD * size_p.max(e.area.sqrt())).powi(2) {
+                // Far field: the hemicube's, or when raycasting the exact factor from the eye point to
+                // the receiver's polygon (a fine source this far out), times one shadow ray.
+                if !all {
+                    continue;
+                }
+                let to = e.centroid - eye;
+                if patch.normal.dot(to) <= 0.0 || e.normal.dot(to) >= 0.0 {
+                    continue;
+                }
+                let f = &mesh.faces[e.face as usize];
+                let mut poly_j = f.v.map(|v| mesh.positions[v as usize]);
+                if e.side == crate::mesh::Side::Back {
+                    poly_j.swap(1, 2);
+                }
+                let poly = crate::analytic::clip_to_hemisphere(eye, patch.normal, &poly_j);
+                let unoccluded =
+                    if poly.len() >= 3 { crate::analytic::point_to_polygon(eye, patch.normal, &poly) } else { 0.0 };
+                self.near[j] = if unoccluded > 0.0 && vis.clear(eye, patch.normal, e.centroid, e.normal) {
+                    unoccluded
+                } else {
+                    0.0
+                };
+                self.near_list.push(j as u32);
+                continue;
+            }
+            // F_Pj = A_j Σ_e (B_e / Σ B A) F_je, F_je exact from the receiver's centroid to element e,
+            // times a shadow ray between the centroids.
+            let mut f = 0.0;
+            for &(c, n, corners, b) in &self.sources {
+                let to = c - e.centroid;
+                if n.dot(to) >= 0.0 || e.normal.dot(to) <= 0.0 {
+                    continue;
+                }
+                let poly = crate::analytic::clip_to_hemisphere(e.centroid, e.normal, &corners);
+                if poly.len() < 3 {
+                    continue;
+                }
+                let unoccluded = crate::analytic::point_to_polygon(e.centroid, e.normal, &poly);
+                if unoccluded > 0.0 && vis.clear(e.centroid, e.normal, c, n) {
+                    f += b * unoccluded;
+                }
+            }
+            self.near[j] = f * e.area / total;
+            self.near_list.push(j as u32);
+        }
+        // Hemicube entries of near receivers give way to the exact ones.
+        let near = &self.near;
+        self.row.retain(|&(j, _)| near[j as usize] < 0.0);
+        for &j in &self.near_list {
+            let f = std::mem::replace(&mut self.near[j as usize], -1.0);
+            if f > 0.0 {
+                self.row.push((j, f));
+            }
+        }
+        let landed: f64 = self.row.iter().map(|e| e.1).sum();
+        if all {
+            // Raycast: no hemicube; what the row leaves over escapes, and it never exceeds all.
+            if landed > 1.0 {
+                self.row.iter_mut().for_each(|e| e.1 /= landed);
+            }
+            cov.elements = landed.min(1.0);
+            cov.escaped = 1.0 - cov.elements;
+        } else if landed > 0.0 {
+            // The near field moves light between receivers but not in or out of the row: the total
+            // that lands stays what the hemicube saw (its pixels tile the hemisphere exactly), so a
+            // closed room stays closed and no shot creates or loses energy.
+            let k = cov.elements / landed;
+            self.row.iter_mut().for_each(|e| e.1 *= k);
+        }
+        cov
     }
 
     /// Recomputes the unshot total exactly (it is kept incrementally).

@@ -8,7 +8,7 @@ use crate::mesh::Mesh;
 use glam::{DVec3, Vec3A};
 use obvhs::bvh2::builder::build_bvh2_from_tris;
 use obvhs::bvh2::Bvh2;
-use obvhs::ray::Ray;
+use obvhs::ray::{Ray, RayHit};
 use obvhs::triangle::Triangle;
 use obvhs::BvhBuildParams;
 use std::time::Duration;
@@ -57,6 +57,59 @@ impl Visibility {
         let ray = Ray::new(Vec3A::from(a.as_vec3()), Vec3A::from(dir), self.offset as f32, (len - self.offset) as f32);
         self.bvh.ray_traverse_miss(ray, |r, id| self.tris[id].intersect(r))
     }
+
+    /// The first face hit by the ray from `a` (lifted off its surface along `na`) in unit direction
+    /// `dir`: its index in the mesh and the distance.
+    pub fn first_hit(&self, a: DVec3, na: DVec3, dir: DVec3) -> Option<(usize, f64)> {
+        let a = a + na * self.offset - self.origin;
+        let ray = Ray::new(Vec3A::from(a.as_vec3()), Vec3A::from(dir.as_vec3()), self.offset as f32, f32::INFINITY);
+        let mut hit = RayHit::none();
+        self.bvh
+            .ray_traverse(ray, &mut hit, |r, id| self.tris[id].intersect(r))
+            .then(|| (self.bvh.primitive_indices[hit.primitive_id as usize] as usize, f64::from(hit.t)))
+    }
+}
+
+/// Directions over the upper hemisphere (z up), cosine-distributed, from a Fibonacci spiral.
+fn hemisphere_directions(n: usize) -> Vec<DVec3> {
+    let golden = std::f64::consts::PI * (3.0 - 5f64.sqrt());
+    (0..n)
+        .map(|k| {
+            let u = (k as f64 + 0.5) / n as f64;
+            let r = u.sqrt();
+            let phi = golden * k as f64;
+            DVec3::new(r * phi.cos(), r * phi.sin(), (1.0 - u).sqrt())
+        })
+        .collect()
+}
+
+/// Rays per element for [`buried_elements`].
+const BURIAL_RAYS: usize = 16;
+
+/// Elements that lie inside a solid or under a cover: at least 15 of 16 cosine-distributed rays
+/// from the centroid hit the non-radiating back of a single-sided face. They receive nothing and
+/// cannot be seen, so display smoothing must not average them into their visible neighbours (the
+/// floor under a block, the ceiling behind a light mounted just below it).
+pub fn buried_elements(mesh: &Mesh, vis: &Visibility) -> Vec<bool> {
+    use rayon::prelude::*;
+    let dirs = hemisphere_directions(BURIAL_RAYS);
+    mesh.elements
+        .par_iter()
+        .map(|e| {
+            let (tx, ty) = e.normal.any_orthonormal_pair();
+            let backs = dirs
+                .iter()
+                .filter(|d| {
+                    let dir = tx * d.x + ty * d.y + e.normal * d.z;
+                    vis.first_hit(e.centroid, e.normal, dir).is_some_and(|(f, _)| {
+                        let face = &mesh.faces[f];
+                        face.back == crate::mesh::NO_ELEMENT && face.normal.dot(dir) > 0.0
+                    })
+                })
+                .count();
+            backs + 1 >= BURIAL_RAYS
+        })
+        .collect()
 }
 
 #[cfg(test)]

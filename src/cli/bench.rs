@@ -12,6 +12,7 @@ use hemirad::output::decode_exr;
 use hemirad::pipeline::{self, Caps, JobSettings};
 use hemirad::render::LinearImage;
 use hemirad::scene::Scene;
+use hemirad::solver::FormFactors;
 use std::collections::HashMap;
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
@@ -73,6 +74,8 @@ fn plan(quick: bool) -> (Vec<Case>, Vec<usize>, u64) {
         hemicube,
         threshold,
         max_shots: None,
+        randomize: true,
+        form_factors: FormFactors::Hybrid,
     };
     let mut cases = Vec::new();
     if quick {
@@ -173,6 +176,8 @@ pub fn run(args: BenchArgs, peak: &dyn Fn() -> (usize, usize)) -> Result<()> {
             hemicube: 128,
             threshold: 1e-9,
             max_shots: Some(scaling_shots),
+            randomize: true,
+            form_factors: FormFactors::Hybrid,
         };
         let (base, _) = peak();
         let r = bench::run(&case, &cornell);

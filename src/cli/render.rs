@@ -6,11 +6,18 @@ use hemirad::output::{self, Exposure, Format, ToneMap};
 use hemirad::pipeline::{self, Caps, JobSettings, Timings, DEFAULT_ELEMENTS};
 use hemirad::report::{Report, ReportInput};
 use hemirad::scene::{self, ImportLimits, NoExternal, Scene};
-use hemirad::solver::{CancelToken, Observer, Solver, DEFAULT_HEMICUBE, DEFAULT_THRESHOLD};
+use hemirad::solver::{CancelToken, FormFactors, Observer, Solver, DEFAULT_HEMICUBE, DEFAULT_THRESHOLD};
 use indicatif::{ProgressBar, ProgressStyle};
 use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
+
+#[derive(Clone, Copy, ValueEnum)]
+pub enum FormFactorArg {
+    Hemicube,
+    Hybrid,
+    Raycast,
+}
 
 #[derive(Clone, Copy, ValueEnum)]
 pub enum ToneArg {
@@ -67,6 +74,18 @@ pub struct RenderArgs {
     /// PNG tone curve.
     #[arg(long, value_enum, default_value_t = ToneArg::Aces)]
     tonemap: ToneArg,
+    /// Seed of the per-shot hemicube rotations and eye positions.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Shoot every hemicube from the shooter's centroid in a fixed orientation (no randomisation).
+    #[arg(long)]
+    fixed_hemicube: bool,
+    /// Start coarser and refine where the direct light changes sharply (within the same budget).
+    #[arg(long)]
+    adaptive: bool,
+    /// Form factors: `hemicube` only, `hybrid` (exact near field), or `raycast` (exact everywhere).
+    #[arg(long, value_enum, default_value_t = FormFactorArg::Hybrid)]
+    form_factors: FormFactorArg,
     /// Worker threads (default: all cores).
     #[arg(long)]
     threads: Option<usize>,
@@ -133,6 +152,14 @@ pub fn run(args: RenderArgs) -> Result<()> {
         camera: args.camera,
         supersample: args.supersample,
         exposure: parse_exposure(&args.exposure)?,
+        randomize: !args.fixed_hemicube,
+        adaptive: args.adaptive,
+        form_factors: match args.form_factors {
+            FormFactorArg::Hemicube => FormFactors::Hemicube,
+            FormFactorArg::Hybrid => FormFactors::Hybrid,
+            FormFactorArg::Raycast => FormFactors::Raycast,
+        },
+        seed: args.seed,
         tonemap: match args.tonemap {
             ToneArg::Aces => ToneMap::Aces,
             ToneArg::Reinhard => ToneMap::Reinhard,

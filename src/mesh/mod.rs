@@ -95,6 +95,8 @@ pub struct Patch {
     /// Its elements are `patch_elements[first..first + count]`.
     pub first: u32,
     pub count: u32,
+    /// The triangle the patch covers (its elements tile it), counter-clockwise about `normal`.
+    pub corners: [DVec3; 3],
 }
 
 /// A scene surface as the mesh keeps it, for reports.
@@ -133,10 +135,15 @@ pub struct Mesh {
     pub patches: Vec<Patch>,
     /// Element ids grouped by patch.
     pub patch_elements: Vec<u32>,
+    /// Elements inside a solid or under a cover ([`crate::visibility::buried_elements`]): left out of
+    /// display smoothing.
+    pub buried: Vec<bool>,
     /// Length of the scene's bounding-box diagonal, metres.
     pub extent: f64,
     pub stats: MeshStats,
     pub warnings: Vec<String>,
+    /// The refinement triangles behind `faces` (same order), kept for further refinement.
+    tris: Vec<Tri>,
 }
 
 /// How to mesh.
@@ -199,7 +206,62 @@ impl Mesh {
         };
         stats.target_edge = h;
         stats.refine = refine_stats;
-        assemble(scene, positions, &tris, surfaces, stats, extent, warnings)
+        let mut mesh = assemble(&scene.materials, positions, tris, surfaces, stats, extent, warnings);
+        mesh.find_buried();
+        mesh
+    }
+
+    fn find_buried(&mut self) {
+        let vis = crate::visibility::Visibility::new(self);
+        self.buried = crate::visibility::buried_elements(self, &vis);
+    }
+
+    /// A copy with every face that holds a marked element (one flag per element) bisected once,
+    /// plus whatever splits conformity then requires — no T-vertices. Elements keep their surface
+    /// and shooting patch.
+    pub fn refined(&self, marked: &[bool]) -> Mesh {
+        let mut tris = self.tris.clone();
+        for (e, el) in self.elements.iter().enumerate() {
+            if marked.get(e).copied().unwrap_or(false) {
+                tris[el.face as usize].split = 1;
+            }
+        }
+        let mut positions = self.positions.clone();
+        let (tris, passes) = refine::refine(&mut positions, &tris, &|t, _| t.split > 0, usize::MAX)
+            .unwrap_or_else(|| (self.tris.clone(), 0));
+        let mut stats = self.stats.clone();
+        stats.refine.closure_passes = passes;
+        let mut mesh = assemble(
+            &self.materials,
+            positions,
+            tris,
+            self.surfaces.clone(),
+            stats,
+            self.extent,
+            self.warnings.clone(),
+        );
+        mesh.find_buried();
+        mesh
+    }
+
+    /// Pairs of elements that share an edge on the same surface and side (each pair once).
+    pub fn edge_neighbours(&self) -> Vec<(u32, u32)> {
+        let mut by_edge: HashMap<(u32, u32, u32, bool), u32> = HashMap::new();
+        let mut out = Vec::new();
+        for (e, el) in self.elements.iter().enumerate() {
+            let v = self.faces[el.face as usize].v;
+            for k in 0..3 {
+                let (a, b) = (v[k], v[(k + 1) % 3]);
+                let key = (a.min(b), a.max(b), el.surface, el.side == Side::Back);
+                match by_edge.remove(&key) {
+                    Some(other) => out.push((other, e as u32)),
+                    None => {
+                        by_edge.insert(key, e as u32);
+                    }
+                }
+            }
+        }
+        out
     }
 
     /// Total area of all elements (both sides of double-sided faces), m².
@@ -208,11 +270,15 @@ impl Mesh {
     }
 
     /// Vertex display values: the area-weighted mean of `values` (one per element) over each smoothing
-    /// group, indexed by group.
+    /// group, indexed by group. Buried elements do not count: a vertex on the rim of a block's
+    /// footprint takes the value of the floor outside it.
     pub fn group_means(&self, values: &[Rgb]) -> Vec<Rgb> {
         let mut sum = vec![Rgb::ZERO; self.group_count];
         let mut weight = vec![0.0f64; self.group_count];
         for (e, el) in self.elements.iter().enumerate() {
+            if self.buried.get(e).copied().unwrap_or(false) {
+                continue;
+            }
             for k in 0..3 {
                 let g = self.corner_group[3 * e + k] as usize;
                 sum[g] += values[e] * el.area;
@@ -276,7 +342,7 @@ fn weld(scene: &Scene) -> (Vec<DVec3>, Vec<Tri>, MeshStats, Vec<SurfaceInfo>) {
                 None => [Vec3::ZERO; 3],
             };
             area += a;
-            tris.push(Tri { v, n: normals, surface: si as u32, tag: 0 });
+            tris.push(Tri { v, n: normals, surface: si as u32, tag: 0, split: 0 });
         }
         surfaces.push(SurfaceInfo { source: s.source.clone(), material: s.material, area });
     }
@@ -284,9 +350,9 @@ fn weld(scene: &Scene) -> (Vec<DVec3>, Vec<Tri>, MeshStats, Vec<SurfaceInfo>) {
 }
 
 fn assemble(
-    scene: &Scene,
+    materials: &[Material],
     positions: Vec<DVec3>,
-    tris: &[Tri],
+    tris: Vec<Tri>,
     surfaces: Vec<SurfaceInfo>,
     stats: MeshStats,
     extent: f64,
@@ -300,7 +366,7 @@ fn assemble(
         let area = 0.5 * cross.length();
         let normal = cross.normalize();
         let centroid = (p[0] + p[1] + p[2]) / 3.0;
-        let material = &scene.materials[surfaces[t.surface as usize].material];
+        let material = &materials[surfaces[t.surface as usize].material];
         let emission = material.emission.to_radiosity().0;
         let mut make = |side: Side, normal: DVec3| {
             elements.push(Element {
@@ -320,26 +386,28 @@ fn assemble(
         let back = if material.double_sided { make(Side::Back, -normal) } else { NO_ELEMENT };
         faces.push(Face { v: t.v, front, back, surface: t.surface, normal, offset: normal.dot(p[0]) });
     }
-    let (corner_group, group_count) = smoothing_groups(&positions, &faces, &elements, tris);
-    let (patches, patch_elements) = make_patches(&mut elements, tris);
+    let (corner_group, group_count) = smoothing_groups(&positions, &faces, &elements, &tris);
+    let (patches, patch_elements) = make_patches(&mut elements, &tris, &faces, &positions);
     Mesh {
         positions,
         faces,
         elements,
         surfaces,
-        materials: scene.materials.clone(),
+        materials: materials.to_vec(),
         corner_group,
         group_count,
         patches,
         patch_elements,
+        buried: Vec::new(),
         extent,
         stats,
         warnings,
+        tris,
     }
 }
 
 /// Groups elements into shooting patches by refinement tag and side; emitters stay single.
-fn make_patches(elements: &mut [Element], tris: &[Tri]) -> (Vec<Patch>, Vec<u32>) {
+fn make_patches(elements: &mut [Element], tris: &[Tri], faces: &[Face], positions: &[DVec3]) -> (Vec<Patch>, Vec<u32>) {
     let mut index: HashMap<(u32, Side), u32> = HashMap::new();
     let mut members: Vec<Vec<u32>> = Vec::new();
     for (e, el) in elements.iter_mut().enumerate() {
@@ -363,10 +431,41 @@ fn make_patches(elements: &mut [Element], tris: &[Tri]) -> (Vec<Patch>, Vec<u32>
             m.iter().map(|&e| elements[e as usize].centroid * elements[e as usize].area).sum::<DVec3>() / area;
         let normal = m.iter().map(|&e| elements[e as usize].normal * elements[e as usize].area).sum::<DVec3>();
         let normal = normal.try_normalize().unwrap_or(elements[m[0] as usize].normal);
-        patches.push(Patch { centroid, normal, area, first: flat.len() as u32, count: m.len() as u32 });
+        let points: Vec<DVec3> = m
+            .iter()
+            .flat_map(|&e| faces[elements[e as usize].face as usize].v.map(|v| positions[v as usize]))
+            .collect();
+        let corners = triangle_hull(&points, centroid, normal);
+        patches.push(Patch { centroid, normal, area, first: flat.len() as u32, count: m.len() as u32, corners });
         flat.extend_from_slice(m);
     }
     (patches, flat)
+}
+
+/// The corners of the triangle that a set of points (the vertices of a patch's elements) spans: the
+/// point farthest from the centroid, the point farthest from it, and the point making the largest
+/// triangle with both; wound counter-clockwise about `normal`.
+fn triangle_hull(points: &[DVec3], centroid: DVec3, normal: DVec3) -> [DVec3; 3] {
+    let far = |from: DVec3| {
+        points
+            .iter()
+            .copied()
+            .fold(from, |best, p| if p.distance_squared(from) > best.distance_squared(from) { p } else { best })
+    };
+    let a = far(centroid);
+    let b = far(a);
+    let c = points.iter().copied().fold(a, |best, p| {
+        if (b - a).cross(p - a).length_squared() > (b - a).cross(best - a).length_squared() {
+            p
+        } else {
+            best
+        }
+    });
+    if (b - a).cross(c - a).dot(normal) >= 0.0 {
+        [a, b, c]
+    } else {
+        [a, c, b]
+    }
 }
 
 /// Assigns each element corner a smoothing group (see the module docs). Greedy clustering against

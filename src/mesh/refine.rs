@@ -18,6 +18,8 @@ pub struct Tri {
     pub n: [Vec3; 3],
     pub surface: u32,
     pub tag: u32,
+    /// Splits still owed to adaptive refinement (each child owes one fewer).
+    pub split: u8,
 }
 
 /// Counts for reports and tuning.
@@ -69,8 +71,8 @@ impl Bisector<'_> {
         let (na, nb, nc) = (t.n[ia], t.n[ib], t.n[ic]);
         let nm = (na + nb).normalize_or_zero();
         [
-            Tri { v: [a, m, c], n: [na, nm, nc], surface: t.surface, tag: t.tag },
-            Tri { v: [m, b, c], n: [nm, nb, nc], surface: t.surface, tag: t.tag },
+            Tri { v: [a, m, c], n: [na, nm, nc], surface: t.surface, tag: t.tag, split: t.split.saturating_sub(1) },
+            Tri { v: [m, b, c], n: [nm, nb, nc], surface: t.surface, tag: t.tag, split: t.split.saturating_sub(1) },
         ]
     }
 }
@@ -245,7 +247,7 @@ mod tests {
             DVec3::new(1.0, 1.0, 0.0),
             DVec3::new(0.0, 1.0, 0.0),
         ];
-        let t = |v| Tri { v, n: [Vec3::ZERO; 3], surface: 0, tag: 0 };
+        let t = |v| Tri { v, n: [Vec3::ZERO; 3], surface: 0, tag: 0, split: 0 };
         (p, vec![t([0, 1, 2]), t([0, 2, 3])])
     }
 
@@ -331,7 +333,7 @@ mod tests {
                     let d = angles[((i + 1) % n) as usize] - angles[i as usize];
                     d.rem_euclid(std::f64::consts::TAU) < std::f64::consts::PI - 0.1
                 })
-                .map(|i| Tri { v: [0, i + 1, (i + 1) % n + 1], n: [Vec3::ZERO; 3], surface: 0, tag: 0 })
+                .map(|i| Tri { v: [0, i + 1, (i + 1) % n + 1], n: [Vec3::ZERO; 3], surface: 0, tag: 0, split: 0 })
                 .collect();
             prop_assume!(!tris.is_empty());
             let (out, _) = uniform(&mut p, &tris, h, usize::MAX).unwrap();

@@ -115,9 +115,9 @@ fn white_furnace_is_uniform() {
     let mean: f64 = mesh.elements.iter().zip(&b).map(|(e, v)| v.g * e.area).sum::<f64>() / area;
     println!("furnace: element RMS deviation {:.3} %, area mean {:+.2e} relative", rms * 100.0, mean / exact - 1.0);
     assert!((mean / exact - 1.0).abs() < 2e-5);
-    // Elementwise deviation is the centre-point hemicube's aliasing and proximity error (largest in
-    // the corners); the area mean is exact by reciprocity.
-    assert!(rms < 0.03, "{rms}");
+    // Elementwise deviation is what is left of aliasing and proximity error (the near field, largest
+    // in the corners, is computed exactly by default); the area mean is exact by reciprocity.
+    assert!(rms < 0.01, "{rms}");
 }
 
 #[test]

@@ -13,7 +13,7 @@ fn read(name: &str) -> hemirad::render::LinearImage {
 }
 
 #[test]
-fn default_settings_are_within_five_percent_of_the_path_tracer() {
+fn default_settings_are_close_to_the_path_tracer() {
     let reference = read("cornell_256.exr");
     let unlit = unlit_pixels(&read("cornell_256_mask.exr"));
     let scene = load_slice(hemirad::DEFAULT_SCENE, &NoExternal, "cornell.gltf", &ImportLimits::default()).unwrap();
@@ -31,6 +31,7 @@ fn default_settings_are_within_five_percent_of_the_path_tracer() {
         all * 100.0,
         off_light * 100.0
     );
-    assert!(all < 0.05, "all pixels: {all}");
-    assert!(off_light < 0.05, "pixels not seeing the light: {off_light}");
+    // Measured 1.68 % and 2.22 %; the bounds leave room for platform rounding only.
+    assert!(all < 0.02, "all pixels: {all}");
+    assert!(off_light < 0.025, "pixels not seeing the light: {off_light}");
 }
