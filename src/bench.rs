@@ -199,6 +199,8 @@ pub struct Case {
     /// Random hemicube rotation and eye placement.
     pub randomize: bool,
     pub form_factors: crate::solver::FormFactors,
+    /// Overshooting factor (`None`: automatic).
+    pub overshoot: Option<f64>,
 }
 
 /// The state of a run as it passes an unshot fraction.
@@ -259,6 +261,7 @@ pub fn run(case: &Case, scene: &Scene) -> Run {
         randomize: case.randomize,
         seed: 0,
         form_factors: case.form_factors,
+        overshoot: case.overshoot,
     };
     let mut solver = Solver::new(&mesh, settings);
     let marks: Vec<f64> = CHECKPOINTS.iter().copied().filter(|&m| m > case.threshold * (1.0 + 1e-9)).collect();
@@ -388,6 +391,7 @@ mod tests {
                 max_shots: None,
                 randomize: true,
                 form_factors: crate::solver::FormFactors::Hybrid,
+                overshoot: None,
             };
             let r = run(&case, &scene.build());
             let last = r.checkpoints.last().unwrap();

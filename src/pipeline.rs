@@ -42,6 +42,8 @@ pub struct JobSettings {
     pub form_factors: FormFactors,
     /// Refine where the direct light changes sharply instead of meshing uniformly.
     pub adaptive: bool,
+    /// Overshooting factor ω (`None`: from the mean reflectance; 1: off).
+    pub overshoot: Option<f64>,
 }
 
 impl Default for JobSettings {
@@ -63,6 +65,7 @@ impl Default for JobSettings {
             seed: 0,
             form_factors: FormFactors::Hybrid,
             adaptive: false,
+            overshoot: None,
         }
     }
 }
@@ -125,6 +128,11 @@ impl JobSettings {
                 return Err(bad("time_limit", format!("{t} must be a positive number of seconds")));
             }
         }
+        if let Some(w) = self.overshoot {
+            if !(w.is_finite() && (1.0..=1.9).contains(&w)) {
+                return Err(bad("overshoot", format!("{w} must be in 1..=1.9 (1 turns overshooting off)")));
+            }
+        }
         if let Exposure::Ev(ev) = self.exposure {
             if !(ev.is_finite() && ev.abs() <= 64.0) {
                 return Err(bad("exposure", format!("{ev} must be `auto` or stops in -64..=64")));
@@ -142,6 +150,7 @@ impl JobSettings {
             randomize: self.randomize,
             seed: self.seed,
             form_factors: self.form_factors,
+            overshoot: self.overshoot,
         }
     }
 

@@ -61,6 +61,10 @@ pub struct SolverSettings {
     pub randomize: bool,
     /// Seed of the rotations and eye positions; the same seed gives the same result.
     pub seed: u64,
+    /// Overshooting factor ω (Feda & Purgathofer 1992): each shot hands out ω × the unshot power.
+    /// `None` picks ω from the area-mean reflectance ρ̄ as 1 + 0.6 ρ̄² (1.15 at ρ̄ = 0.5, 1.54 at
+    /// 0.95, close to the best values measured in RADIOSITY.md §2.3); `Some(1.0)` is plain shooting.
+    pub overshoot: Option<f64>,
     /// How a shot's form factors are computed.
     pub form_factors: FormFactors,
 }
@@ -105,6 +109,7 @@ impl Default for SolverSettings {
             randomize: true,
             seed: 0,
             form_factors: FormFactors::Hybrid,
+            overshoot: None,
         }
     }
 }
@@ -227,6 +232,8 @@ pub struct Solver<'m> {
     /// Per-shot scratch: the shooting patch's lit elements (centroid, normal, corners, radiosity).
     sources: Vec<(DVec3, DVec3, [DVec3; 3], f64)>,
     energy: Energy,
+    /// Over-relaxation factor in use.
+    omega: f64,
     /// Σ shot power that landed on elements, and Σ shot power (channel sums), for the ambient term.
     landed_scalar: f64,
     shot_scalar: f64,
@@ -269,6 +276,13 @@ impl<'m> Solver<'m> {
             Rgb::ZERO
         };
         let needs_rays = settings.form_factors != FormFactors::Hemicube;
+        let omega = settings
+            .overshoot
+            .unwrap_or_else(|| {
+                let r = (mean_reflectance.r + mean_reflectance.g + mean_reflectance.b) / 3.0;
+                1.0 + 0.6 * r * r
+            })
+            .clamp(1.0, 1.9);
         Solver {
             mesh,
             hemicube: Hemicube::new(settings.hemicube, n),
@@ -289,6 +303,7 @@ impl<'m> Solver<'m> {
             landed_scalar: 0.0,
             shot_scalar: 0.0,
             emitted_scalar: emitted.sum(),
+            omega,
             total_area,
             mean_reflectance,
             elapsed: Duration::ZERO,
@@ -326,12 +341,19 @@ impl<'m> Solver<'m> {
         }
     }
 
+    /// Σ |unshot power| / emitted power (channel sums). With overshooting some patches hold
+    /// negative unshot power (light handed out in advance); it counts as work left all the same.
     fn unshot_fraction(&self) -> f64 {
         if self.emitted_scalar > 0.0 {
-            (self.energy.unshot.sum() / self.emitted_scalar).max(0.0)
+            self.unshot.iter().map(|u| u.r.abs() + u.g.abs() + u.b.abs()).sum::<f64>() / self.emitted_scalar
         } else {
             0.0
         }
+    }
+
+    /// The over-relaxation factor ω in use (1 = plain shooting).
+    pub fn overshoot(&self) -> f64 {
+        self.omega
     }
 
     /// Irradiance the ambient term adds, W/m² per channel.
@@ -348,15 +370,20 @@ impl<'m> Solver<'m> {
     /// Radiosity for display: `B_j + ρ_j H_amb` (the stored B is not changed).
     pub fn display_radiosity(&self) -> Vec<Rgb> {
         let amb = self.ambient();
-        self.radiosity.iter().zip(&self.mesh.elements).map(|(&b, e)| b + e.reflectance * amb).collect()
+        // Overshooting can leave a value briefly below its final one; never show light below zero.
+        self.radiosity
+            .iter()
+            .zip(&self.mesh.elements)
+            .map(|(&b, e)| (b + e.reflectance * amb).map(|c| c.max(0.0)))
+            .collect()
     }
 
-    /// The patch to shoot next: the first maximum of unshot power.
+    /// The patch to shoot next: the first maximum of |unshot power|.
     fn pick_shooter(&self) -> Option<usize> {
         let mut best = None;
         let mut best_power = 0.0;
         for (i, u) in self.unshot.iter().enumerate() {
-            let p = u.sum();
+            let p = u.r.abs() + u.g.abs() + u.b.abs();
             if p > best_power {
                 best_power = p;
                 best = Some(i);
@@ -465,8 +492,10 @@ impl<'m> Solver<'m> {
         if self.settings.form_factors != FormFactors::Hemicube {
             cov = self.replace_near_field(i, point + patch.normal * (EYE_LIFT * patch.area.sqrt()), cov);
         }
-        let shot = self.unshot[i];
-        self.unshot[i] = Rgb::ZERO;
+        // Overshooting: hand out ω times the unshot power, leaving (1 − ω) of it (negative for
+        // ω > 1) to be taken back by a later shot of this patch.
+        let shot = self.unshot[i] * self.omega;
+        self.unshot[i] -= shot;
         let mut reflected = Rgb::ZERO;
         for &(j, f) in &self.row {
             let recv = &mesh.elements[j as usize];

@@ -76,6 +76,7 @@ fn plan(quick: bool) -> (Vec<Case>, Vec<usize>, u64) {
         max_shots: None,
         randomize: true,
         form_factors: FormFactors::Hybrid,
+        overshoot: None,
     };
     let mut cases = Vec::new();
     if quick {
@@ -178,6 +179,7 @@ pub fn run(args: BenchArgs, peak: &dyn Fn() -> (usize, usize)) -> Result<()> {
             max_shots: Some(scaling_shots),
             randomize: true,
             form_factors: FormFactors::Hybrid,
+            overshoot: None,
         };
         let (base, _) = peak();
         let r = bench::run(&case, &cornell);

@@ -80,6 +80,9 @@ pub struct RenderArgs {
     /// Shoot every hemicube from the shooter's centroid in a fixed orientation (no randomisation).
     #[arg(long)]
     fixed_hemicube: bool,
+    /// Overshooting factor ω in 1..=1.9 (1: off); default from the scene's mean reflectance.
+    #[arg(long)]
+    overshoot: Option<f64>,
     /// Start coarser and refine where the direct light changes sharply (within the same budget).
     #[arg(long)]
     adaptive: bool,
@@ -153,6 +156,7 @@ pub fn run(args: RenderArgs) -> Result<()> {
         supersample: args.supersample,
         exposure: parse_exposure(&args.exposure)?,
         randomize: !args.fixed_hemicube,
+        overshoot: args.overshoot,
         adaptive: args.adaptive,
         form_factors: match args.form_factors {
             FormFactorArg::Hemicube => FormFactors::Hemicube,

@@ -143,3 +143,37 @@ fn power_is_conserved_shot_by_shot_in_the_cornell_box() {
     assert!(e.reflected.max_channel() <= e.shot.max_channel() * 0.9);
     assert!(solver.radiosity().iter().all(|v| v.is_finite() && v.min_channel() >= 0.0));
 }
+
+#[test]
+fn overshooting_needs_fewer_shots_in_a_bright_room() {
+    // RADIOSITY.md §2.3: with ρ = 0.95 plain shooting needs many passes over the room; handing out
+    // more than the unshot power (and taking the excess back later) converges in far fewer shots.
+    let rho = 0.95;
+    let s = closed_box(rho, 1.0);
+    let mesh = Mesh::build(&s, &MeshSettings { max_elements: 384, elements_per_patch: 1 });
+    let run = |overshoot| {
+        let settings = SolverSettings { hemicube: 32, threshold: 1e-2, overshoot, ..SolverSettings::default() };
+        let mut solver = Solver::new(&mesh, settings);
+        let stop = solver.run(&CancelToken::new(), &mut Quiet);
+        assert_eq!(stop, StopReason::Converged);
+        let area: f64 = mesh.elements.iter().map(|e| e.area).sum();
+        let shown: f64 =
+            mesh.elements.iter().zip(solver.display_radiosity()).map(|(e, v)| v.r * e.area).sum::<f64>() / area;
+        let e = solver.energy();
+        assert!(((e.absorbed + e.escaped + e.unshot).r / e.emitted.r - 1.0).abs() < 1e-9);
+        (solver.progress().shots, shown, solver.overshoot())
+    };
+    let (plain, mean_plain, _) = run(Some(1.0));
+    let (over, mean_over, omega) = run(None);
+    let exact = mesh.elements.iter().map(|e| e.emission.r * e.area).sum::<f64>()
+        / mesh.elements.iter().map(|e| e.area).sum::<f64>()
+        / (1.0 - rho);
+    println!(
+        "ρ = {rho}: {plain} shots plain, {over} with ω = {omega:.2} ({:.2}× fewer); displayed means {:+.3} % and {:+.3} % from Ē/(1−ρ)",
+        plain as f64 / over as f64,
+        (mean_plain / exact - 1.0) * 100.0,
+        (mean_over / exact - 1.0) * 100.0
+    );
+    assert!(plain as f64 >= 2.0 * over as f64, "{plain} vs {over}");
+    assert!((mean_over / exact - 1.0).abs() < 0.02);
+}
