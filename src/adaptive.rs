@@ -156,12 +156,14 @@ mod tests {
             reflectance: Rgb::splat(0.5),
             emission: Radiance::default(),
             double_sided: false,
+            textures: Default::default(),
         });
         let lamp = s.add_material(Material {
             source: None,
             reflectance: Rgb::ZERO,
             emission: Radiance(Rgb::splat(10.0)),
             double_sided: false,
+            textures: Default::default(),
         });
         let quad = |s: &mut Scene, m, o: Vec3, u: Vec3, v: Vec3| {
             s.add_surface("q", m, vec![o, o + u, o + u + v, o + v], vec![[0, 1, 2], [0, 2, 3]]).unwrap();

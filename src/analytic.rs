@@ -30,6 +30,17 @@ pub fn point_to_polygon(p: DVec3, n: DVec3, verts: &[DVec3]) -> f64 {
     (sum / (2.0 * PI)).abs()
 }
 
+/// Solid angle (sr) of triangle `t` seen from point `p` (Van Oosterom & Strackee 1983):
+/// `tan(Ω/2) = |a·(b×c)| / (abc + (a·b)c + (a·c)b + (b·c)a)` with `a, b, c` the vectors to the
+/// corners and `a, b, c` also their lengths.
+pub fn triangle_solid_angle(p: DVec3, t: [DVec3; 3]) -> f64 {
+    let (a, b, c) = (t[0] - p, t[1] - p, t[2] - p);
+    let (la, lb, lc) = (a.length(), b.length(), c.length());
+    let num = a.dot(b.cross(c)).abs();
+    let den = la * lb * lc + a.dot(b) * lc + a.dot(c) * lb + b.dot(c) * la;
+    2.0 * num.atan2(den)
+}
+
 /// Clips a polygon to the half-space `n·(x − p) ≥ 0` (Sutherland–Hodgman), so [`point_to_polygon`]
 /// can be applied to polygons that straddle the tangent plane.
 pub fn clip_to_hemisphere(p: DVec3, n: DVec3, verts: &[DVec3]) -> Vec<DVec3> {
@@ -115,6 +126,23 @@ mod tests {
                 / (2.0 * PI)
         };
         assert!((f - 4.0 * g(0.5, 0.5)).abs() < 1e-12, "{f}");
+    }
+
+    #[test]
+    fn solid_angles_of_triangles() {
+        // The two triangles of a face of a cube seen from its centre: 4π/6 together.
+        let q = [
+            DVec3::new(-1.0, -1.0, 1.0),
+            DVec3::new(1.0, -1.0, 1.0),
+            DVec3::new(1.0, 1.0, 1.0),
+            DVec3::new(-1.0, 1.0, 1.0),
+        ];
+        let s = triangle_solid_angle(DVec3::ZERO, [q[0], q[1], q[2]])
+            + triangle_solid_angle(DVec3::ZERO, [q[0], q[2], q[3]]);
+        assert!((s - 4.0 * PI / 6.0).abs() < 1e-12, "{s}");
+        // Far away: area × cos / r².
+        let far = triangle_solid_angle(DVec3::new(0.0, 0.0, -100.0), [DVec3::ZERO, DVec3::X, DVec3::Y]);
+        assert!((far / (0.5 / 1e4) - 1.0).abs() < 1e-3);
     }
 
     #[test]

@@ -71,6 +71,7 @@ fn mat(s: &mut Scene, rho: f64, radiance: f64) -> usize {
         reflectance: Rgb::splat(rho),
         emission: Radiance(Rgb::splat(radiance)),
         double_sided: false,
+        textures: Default::default(),
     })
 }
 

@@ -311,7 +311,7 @@ impl Hemicube {
     /// A hemicube of `resolution` for scenes of up to `elements` element ids.
     pub fn new(resolution: usize, elements: usize) -> Self {
         let delta = DeltaFormFactors::new(resolution);
-        let r = resolution;
+        let r = delta.resolution;
         let group = |faces: &[usize]| FaceGroup {
             buffers: faces
                 .iter()

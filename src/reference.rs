@@ -249,12 +249,14 @@ mod tests {
             reflectance: Rgb::ZERO,
             emission: Radiance(Rgb::ONE),
             double_sided: false,
+            textures: Default::default(),
         });
         let grey = s.add_material(Material {
             source: None,
             reflectance: Rgb::splat(0.5),
             emission: Radiance::default(),
             double_sided: false,
+            textures: Default::default(),
         });
         quad(&mut s, light, Vec3::ZERO, Vec3::X, Vec3::Y);
         if perpendicular {

@@ -277,6 +277,7 @@ mod tests {
             reflectance: Rgb::splat(0.5),
             emission: Radiance(Rgb::ONE),
             double_sided,
+            textures: Default::default(),
         });
         let p = vec![
             Vec3::new(-1.0, -1.0, 0.0),

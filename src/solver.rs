@@ -118,6 +118,32 @@ impl Default for SolverSettings {
 /// well clear of neighbouring walls (an eye nearer a wall than the near plane would see through it).
 const JITTER_SHRINK: f64 = 0.8;
 
+/// The solid angle a point light shines into, weighted by its falloff: 4π, or for a spot
+/// `2π ∫ falloff(θ) sin θ dθ` (Simpson's rule; the falloff is smooth).
+fn light_solid_angle(light: &crate::scene::PointLight) -> f64 {
+    match light.spot {
+        None => 4.0 * std::f64::consts::PI,
+        Some(spot) => {
+            let local = crate::scene::Spot { axis: Vec3::Z, ..spot };
+            let outer = f64::from(spot.outer).clamp(0.0, std::f64::consts::PI);
+            let n = 2000;
+            let h = outer / n as f64;
+            let g = |t: f64| {
+                let d = Vec3::new(t.sin() as f32, 0.0, t.cos() as f32);
+                f64::from(local.falloff(d)) * t.sin()
+            };
+            let mut sum = g(0.0) + g(outer);
+            for k in 1..n {
+                sum += g(k as f64 * h) * if k % 2 == 1 { 4.0 } else { 2.0 };
+            }
+            2.0 * std::f64::consts::PI * sum * h / 3.0
+        }
+    }
+}
+
+/// Elements whose normals are within about 1° of their patch's count as coplanar with it.
+const COPLANAR_COS: f64 = 0.99985;
+
 /// SplitMix64 (Steele, Lea & Flood 2014): a well-mixed 64-bit hash for seeding per-shot randomness.
 fn splitmix64(mut x: u64) -> u64 {
     x = x.wrapping_add(0x9E37_79B9_7F4A_7C15);
@@ -217,6 +243,8 @@ pub struct Solver<'m> {
     radiosity: Vec<Rgb>,
     /// Unshot power ΔΦ_P per shooting patch, W.
     unshot: Vec<Rgb>,
+    /// Power of each point light not yet shot (all of it until its one shot), W.
+    light_unshot: Vec<Rgb>,
     local: Vec<Vec3>,
     tris: Vec<[u32; 3]>,
     ids: Vec<u32>,
@@ -268,14 +296,16 @@ impl<'m> Solver<'m> {
         for e in &mesh.elements {
             unshot[e.patch as usize] += e.emission * e.area;
         }
-        let emitted = unshot.iter().fold(Rgb::ZERO, |a, &b| a + b);
+        // A point light's power is I × the solid angle it lights: 4π, or its cone's (weighted).
+        let light_unshot: Vec<Rgb> = mesh.lights.iter().map(|l| l.intensity * light_solid_angle(l)).collect();
+        let emitted = unshot.iter().chain(&light_unshot).fold(Rgb::ZERO, |a, &b| a + b);
         let total_area = mesh.element_area();
         let mean_reflectance = if total_area > 0.0 {
             mesh.elements.iter().fold(Rgb::ZERO, |a, e| a + e.reflectance * e.area) / total_area
         } else {
             Rgb::ZERO
         };
-        let needs_rays = settings.form_factors != FormFactors::Hemicube;
+        let needs_rays = settings.form_factors != FormFactors::Hemicube || !mesh.lights.is_empty();
         let omega = settings
             .overshoot
             .unwrap_or_else(|| {
@@ -289,6 +319,7 @@ impl<'m> Solver<'m> {
             settings,
             radiosity,
             unshot,
+            light_unshot,
             local: vec![Vec3::ZERO; mesh.positions.len()],
             tris: mesh.faces.iter().map(|f| f.v).collect(),
             ids: vec![0; mesh.faces.len()],
@@ -345,7 +376,8 @@ impl<'m> Solver<'m> {
     /// negative unshot power (light handed out in advance); it counts as work left all the same.
     fn unshot_fraction(&self) -> f64 {
         if self.emitted_scalar > 0.0 {
-            self.unshot.iter().map(|u| u.r.abs() + u.g.abs() + u.b.abs()).sum::<f64>() / self.emitted_scalar
+            self.unshot.iter().chain(&self.light_unshot).map(|u| u.r.abs() + u.g.abs() + u.b.abs()).sum::<f64>()
+                / self.emitted_scalar
         } else {
             0.0
         }
@@ -411,11 +443,16 @@ impl<'m> Solver<'m> {
             if past_deadline() {
                 return StopReason::TimeLimit;
             }
-            let Some(i) = self.pick_shooter() else {
-                return StopReason::Converged;
-            };
             let interrupted = || cancel.is_cancelled() || past_deadline();
-            if self.shoot(i, &interrupted).is_err() {
+            // Point lights shoot first, once each: they hold no reflected light to shoot again.
+            let result = match self.light_unshot.iter().position(|u| u.sum() > 0.0) {
+                Some(k) => self.shoot_light(k, &interrupted),
+                None => match self.pick_shooter() {
+                    Some(i) => self.shoot(i, &interrupted),
+                    None => return StopReason::Converged,
+                },
+            };
+            if result.is_err() {
                 self.elapsed = start.elapsed();
                 return if cancel.is_cancelled() { StopReason::Cancelled } else { StopReason::TimeLimit };
             }
@@ -468,7 +505,7 @@ impl<'m> Solver<'m> {
     pub fn shoot(&mut self, i: usize, interrupted: &(dyn Fn() -> bool + Sync)) -> Result<Coverage, Interrupted> {
         let patch = self.mesh.patches[i];
         let [a, b, t] = shot_randoms(self.settings.seed, self.shots);
-        let (point, turn) = if self.settings.randomize {
+        let ((point, normal), turn) = if self.settings.randomize {
             // A patch's first shot (usually its strongest) looks from its power centre, the midpoint
             // rule; later shots from a point drawn by power, averaging the one-point error down.
             let eye = if self.patch_shots[i] == 0 { self.power_centroid(i) } else { self.power_sample(i, [a, b, t]) };
@@ -484,13 +521,13 @@ impl<'m> Solver<'m> {
                 }
                 Coverage::default()
             }
-            _ => self.compute_row(point, patch.normal, patch.area.sqrt(), turn, interrupted)?,
+            _ => self.compute_row(point, normal, patch.area.sqrt(), turn, interrupted)?,
         };
         self.row.clear();
         let row = &mut self.row;
         self.hemicube.drain(|j, f| row.push((j as u32, f)));
         if self.settings.form_factors != FormFactors::Hemicube {
-            cov = self.replace_near_field(i, point + patch.normal * (EYE_LIFT * patch.area.sqrt()), cov);
+            cov = self.replace_near_field(i, point + normal * (EYE_LIFT * patch.area.sqrt()), normal, cov);
         }
         // Overshooting: hand out ω times the unshot power, leaving (1 − ω) of it (negative for
         // ω > 1) to be taken back by a later shot of this patch.
@@ -519,31 +556,104 @@ impl<'m> Solver<'m> {
         Ok(cov)
     }
 
+    /// One shot of point light `k`, exactly: element `j` receives `ρ_j I Ω_j V_j`, where `Ω_j` is
+    /// the solid angle the element subtends at the light (Van Oosterom & Strackee 1983), times the
+    /// spot falloff toward it, and `V_j` the fraction of four shadow rays to it that are clear. A
+    /// single hemicube would alias here: a point light shoots only once, so nothing averages out.
+    pub fn shoot_light(&mut self, k: usize, interrupted: &(dyn Fn() -> bool + Sync)) -> Result<Coverage, Interrupted> {
+        let mesh = self.mesh;
+        let light = mesh.lights[k].clone();
+        let Some(vis) = &self.visibility else { return Err(Interrupted) };
+        let eye = light.position.as_dvec3();
+        let mut landed = 0.0f64;
+        self.row.clear();
+        for (j, e) in mesh.elements.iter().enumerate() {
+            if j % 4096 == 4095 && interrupted() {
+                self.row.clear();
+                return Err(Interrupted);
+            }
+            let to = e.centroid - eye;
+            if e.normal.dot(to) >= 0.0 || mesh.buried.get(j).copied().unwrap_or(false) {
+                continue;
+            }
+            let falloff = light.spot.map_or(1.0, |s| f64::from(s.falloff(to.normalize_or_zero().as_vec3())));
+            if falloff <= 0.0 {
+                continue;
+            }
+            let f = &mesh.faces[e.face as usize];
+            let p = f.v.map(|v| mesh.positions[v as usize]);
+            let omega = crate::analytic::triangle_solid_angle(eye, p);
+            // Four shadow rays to the centroids of the element's midpoint subdivision.
+            let (m01, m12, m20) = ((p[0] + p[1]) * 0.5, (p[1] + p[2]) * 0.5, (p[2] + p[0]) * 0.5);
+            let targets =
+                [(p[0] + m01 + m20) / 3.0, (m01 + p[1] + m12) / 3.0, (m20 + m12 + p[2]) / 3.0, (m01 + m12 + m20) / 3.0];
+            let seen = targets.iter().filter(|t| vis.clear(eye, to.normalize_or_zero(), **t, e.normal)).count();
+            let w = omega * falloff * seen as f64 / 4.0;
+            if w > 0.0 {
+                self.row.push((j as u32, w));
+                landed += w;
+            }
+        }
+        let intensity = light.intensity;
+        let mut reflected = Rgb::ZERO;
+        for &(j, w) in &self.row {
+            let recv = &mesh.elements[j as usize];
+            let gained = recv.reflectance * intensity * w;
+            self.radiosity[j as usize] += gained / recv.area;
+            self.unshot[recv.patch as usize] += gained;
+            reflected += gained;
+        }
+        let shot = std::mem::take(&mut self.light_unshot[k]);
+        let landed_power = intensity * landed;
+        self.energy.shot += shot;
+        self.energy.reflected += reflected;
+        // What does not land on a radiating side leaves the scene or is absorbed by a back face.
+        self.energy.escaped += shot - landed_power;
+        self.energy.absorbed += landed_power - reflected;
+        self.energy.unshot = self.energy.unshot - shot + reflected;
+        self.landed_scalar += landed_power.sum();
+        self.shot_scalar += shot.sum();
+        self.shots += 1;
+        let total = light_solid_angle(&light);
+        Ok(Coverage { elements: landed / total, occluders: 0.0, escaped: 1.0 - landed / total })
+    }
+
     /// Where patch `i`'s power comes from: the centroid of its elements weighted by the power they
     /// have received (radiosity × area). A patch partly under a block holds no power under it, so it
     /// must not shoot from there (its hemicube would see only the block's inside and lose the shot).
     /// Falls back to the area centroid while nothing has been received.
-    fn power_centroid(&self, i: usize) -> DVec3 {
+    ///
+    /// A patch of elements that are not coplanar (a cluster of a curved input mesh) instead looks
+    /// from the centroid of its element nearest that point, along that element's normal: an eye
+    /// floating off a curved cluster would near-clip the cluster's own close elements and see
+    /// through the holes.
+    fn power_centroid(&self, i: usize) -> (DVec3, DVec3) {
         let mesh = self.mesh;
         let p = &mesh.patches[i];
+        let members = &mesh.patch_elements[p.first as usize..(p.first + p.count) as usize];
         let mut sum = DVec3::ZERO;
         let mut weight = 0.0;
-        for &e in &mesh.patch_elements[p.first as usize..(p.first + p.count) as usize] {
+        for &e in members {
             let el = &mesh.elements[e as usize];
             let w = self.radiosity[e as usize].sum() * el.area;
             sum += el.centroid * w;
             weight += w;
         }
-        if weight > 0.0 {
-            sum / weight
-        } else {
-            p.centroid
+        let point = if weight > 0.0 { sum / weight } else { p.centroid };
+        let coplanar = members.iter().all(|&e| mesh.elements[e as usize].normal.dot(p.normal) > COPLANAR_COS);
+        if coplanar {
+            return (point, p.normal);
         }
+        let nearest = members
+            .iter()
+            .map(|&e| &mesh.elements[e as usize])
+            .min_by(|a, b| a.centroid.distance_squared(point).total_cmp(&b.centroid.distance_squared(point)));
+        nearest.map_or((point, p.normal), |e| (e.centroid, e.normal))
     }
 
     /// A random point of patch `i`: an element drawn with probability ∝ its power, then a point of
     /// that element's inner part (shrunk about its centroid, so no eye sits on a wall's foot).
-    fn power_sample(&self, i: usize, r: [f64; 3]) -> DVec3 {
+    fn power_sample(&self, i: usize, r: [f64; 3]) -> (DVec3, DVec3) {
         let mesh = self.mesh;
         let p = &mesh.patches[i];
         let members = &mesh.patch_elements[p.first as usize..(p.first + p.count) as usize];
@@ -552,7 +662,7 @@ impl<'m> Solver<'m> {
         // Nothing received yet (or NaN): the area centroid.
         let has_power = total > 0.0;
         if !has_power {
-            return p.centroid;
+            return (p.centroid, p.normal);
         }
         // r[2] also sets the rotation; reuse its low bits for the element choice.
         let mut pick = (r[2] * 1024.0).fract() * total;
@@ -569,14 +679,15 @@ impl<'m> Solver<'m> {
         let [p0, p1, p2] = f.v.map(|v| mesh.positions[v as usize]);
         let (a, b) = if r[0] + r[1] > 1.0 { (1.0 - r[0], 1.0 - r[1]) } else { (r[0], r[1]) };
         let q = p0 + (p1 - p0) * a + (p2 - p0) * b;
-        el.centroid + (q - el.centroid) * JITTER_SHRINK
+        let coplanar = members.iter().all(|&e| mesh.elements[e as usize].normal.dot(p.normal) > COPLANAR_COS);
+        (el.centroid + (q - el.centroid) * JITTER_SHRINK, if coplanar { p.normal } else { el.normal })
     }
 
     /// Replaces the row's near-field entries (all entries for [`FormFactors::Raycast`]) by exact
     /// point-to-polygon factors times ray-cast visibility, through reciprocity
     /// `F_Pj = F_jP A_j / A_P`, and keeps the row's total within what the hemicube saw landing on
     /// elements (so no energy is created). Returns the updated coverage.
-    fn replace_near_field(&mut self, i: usize, eye: DVec3, mut cov: Coverage) -> Coverage {
+    fn replace_near_field(&mut self, i: usize, eye: DVec3, eye_normal: DVec3, mut cov: Coverage) -> Coverage {
         let mesh = self.mesh;
         let Some(vis) = &self.visibility else { return cov };
         let patch = &mesh.patches[i];
@@ -616,7 +727,7 @@ impl<'m> Solver<'m> {
                     continue;
                 }
                 let to = e.centroid - eye;
-                if patch.normal.dot(to) <= 0.0 || e.normal.dot(to) >= 0.0 {
+                if eye_normal.dot(to) <= 0.0 || e.normal.dot(to) >= 0.0 {
                     continue;
                 }
                 let f = &mesh.faces[e.face as usize];
@@ -624,14 +735,11 @@ impl<'m> Solver<'m> {
                 if e.side == crate::mesh::Side::Back {
                     poly_j.swap(1, 2);
                 }
-                let poly = crate::analytic::clip_to_hemisphere(eye, patch.normal, &poly_j);
+                let poly = crate::analytic::clip_to_hemisphere(eye, eye_normal, &poly_j);
                 let unoccluded =
-                    if poly.len() >= 3 { crate::analytic::point_to_polygon(eye, patch.normal, &poly) } else { 0.0 };
-                self.near[j] = if unoccluded > 0.0 && vis.clear(eye, patch.normal, e.centroid, e.normal) {
-                    unoccluded
-                } else {
-                    0.0
-                };
+                    if poly.len() >= 3 { crate::analytic::point_to_polygon(eye, eye_normal, &poly) } else { 0.0 };
+                self.near[j] =
+                    if unoccluded > 0.0 && vis.clear(eye, eye_normal, e.centroid, e.normal) { unoccluded } else { 0.0 };
                 self.near_list.push(j as u32);
                 continue;
             }

@@ -128,6 +128,7 @@ mod tests {
             reflectance: Rgb::splat(0.5),
             emission: Radiance::default(),
             double_sided: false,
+            textures: Default::default(),
         });
         // A unit square wall in the plane x = 0.
         let p = vec![

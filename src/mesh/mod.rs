@@ -15,6 +15,7 @@
 pub mod refine;
 
 use crate::color::Rgb;
+use crate::scene::texture::Texture;
 use crate::scene::{Material, Scene, SurfaceSource, MAX_COORDINATE};
 use glam::{DVec3, Vec3};
 use refine::{RefineStats, Tri};
@@ -95,8 +96,6 @@ pub struct Patch {
     /// Its elements are `patch_elements[first..first + count]`.
     pub first: u32,
     pub count: u32,
-    /// The triangle the patch covers (its elements tile it), counter-clockwise about `normal`.
-    pub corners: [DVec3; 3],
 }
 
 /// A scene surface as the mesh keeps it, for reports.
@@ -106,6 +105,8 @@ pub struct SurfaceInfo {
     pub material: usize,
     /// Geometric area after cleaning, m² (one side).
     pub area: f64,
+    /// Whether the surface has texture coordinate sets 0 and 1.
+    pub has_uv: [bool; 2],
 }
 
 /// Counts from meshing.
@@ -144,6 +145,10 @@ pub struct Mesh {
     pub warnings: Vec<String>,
     /// The refinement triangles behind `faces` (same order), kept for further refinement.
     tris: Vec<Tri>,
+    /// The scene's textures, for element reflectance and emission (shared, not copied).
+    textures: std::sync::Arc<Vec<Texture>>,
+    /// Point and spot lights (they shoot, but have no elements).
+    pub lights: Vec<crate::scene::PointLight>,
 }
 
 /// How to mesh.
@@ -195,9 +200,7 @@ impl Mesh {
                 ));
             }
             let mut tris = tris;
-            for (i, t) in tris.iter_mut().enumerate() {
-                t.tag = i as u32;
-            }
+            cluster_tags(&mut tris, &positions, settings.elements_per_patch);
             (positions, tris, f64::INFINITY, RefineStats::default())
         } else {
             // Each bisection halves an area: k elements per patch means patch edges √k times longer.
@@ -206,7 +209,9 @@ impl Mesh {
         };
         stats.target_edge = h;
         stats.refine = refine_stats;
-        let mut mesh = assemble(&scene.materials, positions, tris, surfaces, stats, extent, warnings);
+        let textures = std::sync::Arc::new(scene.textures.clone());
+        let mut mesh = assemble(&scene.materials, textures, positions, tris, surfaces, stats, extent, warnings);
+        mesh.lights = scene.lights.clone();
         mesh.find_buried();
         mesh
     }
@@ -233,6 +238,7 @@ impl Mesh {
         stats.refine.closure_passes = passes;
         let mut mesh = assemble(
             &self.materials,
+            self.textures.clone(),
             positions,
             tris,
             self.surfaces.clone(),
@@ -240,6 +246,7 @@ impl Mesh {
             self.extent,
             self.warnings.clone(),
         );
+        mesh.lights = self.lights.clone();
         mesh.find_buried();
         mesh
     }
@@ -342,15 +349,26 @@ fn weld(scene: &Scene) -> (Vec<DVec3>, Vec<Tri>, MeshStats, Vec<SurfaceInfo>) {
                 None => [Vec3::ZERO; 3],
             };
             area += a;
-            tris.push(Tri { v, n: normals, surface: si as u32, tag: 0, split: 0 });
+            let uv = [0, 1].map(|k| match &s.uvs[k] {
+                Some(u) => t.map(|i| u[i as usize]),
+                None => [glam::Vec2::ZERO; 3],
+            });
+            tris.push(Tri { v, n: normals, surface: si as u32, tag: 0, split: 0, uv });
         }
-        surfaces.push(SurfaceInfo { source: s.source.clone(), material: s.material, area });
+        surfaces.push(SurfaceInfo {
+            source: s.source.clone(),
+            material: s.material,
+            area,
+            has_uv: [s.uvs[0].is_some(), s.uvs[1].is_some()],
+        });
     }
     (positions, tris, stats, surfaces)
 }
 
+#[allow(clippy::too_many_arguments)]
 fn assemble(
     materials: &[Material],
+    textures: std::sync::Arc<Vec<Texture>>,
     positions: Vec<DVec3>,
     tris: Vec<Tri>,
     surfaces: Vec<SurfaceInfo>,
@@ -366,8 +384,22 @@ fn assemble(
         let area = 0.5 * cross.length();
         let normal = cross.normalize();
         let centroid = (p[0] + p[1] + p[2]) / 3.0;
-        let material = &materials[surfaces[t.surface as usize].material];
-        let emission = material.emission.to_radiosity().0;
+        let info = &surfaces[t.surface as usize];
+        let material = &materials[info.material];
+        // Texture means over the element's texture-space triangle, in linear space.
+        let textured = |r: Option<crate::scene::texture::TextureRef>| {
+            r.filter(|r| info.has_uv[r.texcoord as usize]).and_then(|r| {
+                textures.get(r.texture).map(|tex| Rgb::from_f32(tex.triangle_mean(&r, t.uv[r.texcoord as usize])))
+            })
+        };
+        let reflectance = match textured(material.textures.base_color) {
+            Some(m) => (material.reflectance * m).clamp(0.0, crate::scene::MAX_REFLECTANCE),
+            None => material.reflectance,
+        };
+        let emission = match textured(material.textures.emissive) {
+            Some(m) => material.emission.to_radiosity().0 * m,
+            None => material.emission.to_radiosity().0,
+        };
         let mut make = |side: Side, normal: DVec3| {
             elements.push(Element {
                 face: fi as u32,
@@ -376,7 +408,7 @@ fn assemble(
                 centroid,
                 normal,
                 area,
-                reflectance: material.reflectance,
+                reflectance,
                 emission,
                 patch: 0,
             });
@@ -387,7 +419,7 @@ fn assemble(
         faces.push(Face { v: t.v, front, back, surface: t.surface, normal, offset: normal.dot(p[0]) });
     }
     let (corner_group, group_count) = smoothing_groups(&positions, &faces, &elements, &tris);
-    let (patches, patch_elements) = make_patches(&mut elements, &tris, &faces, &positions);
+    let (patches, patch_elements) = make_patches(&mut elements, &tris);
     Mesh {
         positions,
         faces,
@@ -403,11 +435,50 @@ fn assemble(
         stats,
         warnings,
         tris,
+        textures,
+        lights: Vec::new(),
+    }
+}
+
+/// Shooting patches for a mesh that is not refined (more input triangles than the budget): nearby
+/// triangles of one surface that face the same principal direction, grouped in a grid whose cells
+/// hold about `per_patch` of them, so shots scale with the patch count even for million-triangle
+/// inputs.
+fn cluster_tags(tris: &mut [Tri], positions: &[DVec3], per_patch: usize) {
+    if per_patch <= 1 || tris.is_empty() {
+        for (i, t) in tris.iter_mut().enumerate() {
+            t.tag = i as u32;
+        }
+        return;
+    }
+    let area_of = |t: &Tri| {
+        let p = t.v.map(|i| positions[i as usize]);
+        ((p[1] - p[0]).cross(p[2] - p[0]).length() * 0.5, (p[0] + p[1] + p[2]) / 3.0, (p[1] - p[0]).cross(p[2] - p[0]))
+    };
+    let total: f64 = tris.iter().map(|t| area_of(t).0).sum();
+    // Cell edge so a cell of a flat surface holds about `per_patch` average triangles.
+    let cell = (total / tris.len() as f64 * per_patch as f64).sqrt().max(1e-12);
+    let mut ids: HashMap<(u32, i64, i64, i64, u8), u32> = HashMap::new();
+    for t in tris.iter_mut() {
+        let (_, c, n) = area_of(t);
+        let a = n.abs();
+        let axis = if a.x >= a.y && a.x >= a.z {
+            0
+        } else if a.y >= a.z {
+            1
+        } else {
+            2
+        };
+        let dir = axis * 2 + u8::from(n[axis as usize] < 0.0);
+        let key =
+            (t.surface, (c.x / cell).floor() as i64, (c.y / cell).floor() as i64, (c.z / cell).floor() as i64, dir);
+        let next = ids.len() as u32;
+        t.tag = *ids.entry(key).or_insert(next);
     }
 }
 
 /// Groups elements into shooting patches by refinement tag and side; emitters stay single.
-fn make_patches(elements: &mut [Element], tris: &[Tri], faces: &[Face], positions: &[DVec3]) -> (Vec<Patch>, Vec<u32>) {
+fn make_patches(elements: &mut [Element], tris: &[Tri]) -> (Vec<Patch>, Vec<u32>) {
     let mut index: HashMap<(u32, Side), u32> = HashMap::new();
     let mut members: Vec<Vec<u32>> = Vec::new();
     for (e, el) in elements.iter_mut().enumerate() {
@@ -431,41 +502,10 @@ fn make_patches(elements: &mut [Element], tris: &[Tri], faces: &[Face], position
             m.iter().map(|&e| elements[e as usize].centroid * elements[e as usize].area).sum::<DVec3>() / area;
         let normal = m.iter().map(|&e| elements[e as usize].normal * elements[e as usize].area).sum::<DVec3>();
         let normal = normal.try_normalize().unwrap_or(elements[m[0] as usize].normal);
-        let points: Vec<DVec3> = m
-            .iter()
-            .flat_map(|&e| faces[elements[e as usize].face as usize].v.map(|v| positions[v as usize]))
-            .collect();
-        let corners = triangle_hull(&points, centroid, normal);
-        patches.push(Patch { centroid, normal, area, first: flat.len() as u32, count: m.len() as u32, corners });
+        patches.push(Patch { centroid, normal, area, first: flat.len() as u32, count: m.len() as u32 });
         flat.extend_from_slice(m);
     }
     (patches, flat)
-}
-
-/// The corners of the triangle that a set of points (the vertices of a patch's elements) spans: the
-/// point farthest from the centroid, the point farthest from it, and the point making the largest
-/// triangle with both; wound counter-clockwise about `normal`.
-fn triangle_hull(points: &[DVec3], centroid: DVec3, normal: DVec3) -> [DVec3; 3] {
-    let far = |from: DVec3| {
-        points
-            .iter()
-            .copied()
-            .fold(from, |best, p| if p.distance_squared(from) > best.distance_squared(from) { p } else { best })
-    };
-    let a = far(centroid);
-    let b = far(a);
-    let c = points.iter().copied().fold(a, |best, p| {
-        if (b - a).cross(p - a).length_squared() > (b - a).cross(best - a).length_squared() {
-            p
-        } else {
-            best
-        }
-    });
-    if (b - a).cross(c - a).dot(normal) >= 0.0 {
-        [a, b, c]
-    } else {
-        [a, c, b]
-    }
 }
 
 /// Assigns each element corner a smoothing group (see the module docs). Greedy clustering against
@@ -540,6 +580,7 @@ mod tests {
             reflectance: Rgb::splat(0.5),
             emission: Radiance::default(),
             double_sided,
+            textures: Default::default(),
         });
         let p = vec![
             Vec3::new(0.0, 0.0, 0.0),

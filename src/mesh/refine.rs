@@ -7,7 +7,7 @@
 //! smallest angle, and right isosceles triangles (split quads) stay right isosceles. Ties between
 //! equally long edges are broken by a global edge order, so two neighbours always agree.
 
-use glam::{DVec3, Vec3};
+use glam::{DVec3, Vec2, Vec3};
 use std::collections::HashMap;
 
 /// A triangle in refinement. `n` are the file's corner normals (zero when it gave none); `tag` is
@@ -20,6 +20,8 @@ pub struct Tri {
     pub tag: u32,
     /// Splits still owed to adaptive refinement (each child owes one fewer).
     pub split: u8,
+    /// Corner texture coordinates, sets 0 and 1 (zero when the surface has none).
+    pub uv: [[Vec2; 3]; 2],
 }
 
 /// Counts for reports and tuning.
@@ -70,9 +72,26 @@ impl Bisector<'_> {
         });
         let (na, nb, nc) = (t.n[ia], t.n[ib], t.n[ic]);
         let nm = (na + nb).normalize_or_zero();
+        let split = t.split.saturating_sub(1);
+        let uv = |k: usize| (t.uv[k][ia], t.uv[k][ib], t.uv[k][ic], (t.uv[k][ia] + t.uv[k][ib]) * 0.5);
+        let (u0, u1) = (uv(0), uv(1));
         [
-            Tri { v: [a, m, c], n: [na, nm, nc], surface: t.surface, tag: t.tag, split: t.split.saturating_sub(1) },
-            Tri { v: [m, b, c], n: [nm, nb, nc], surface: t.surface, tag: t.tag, split: t.split.saturating_sub(1) },
+            Tri {
+                v: [a, m, c],
+                n: [na, nm, nc],
+                surface: t.surface,
+                tag: t.tag,
+                split,
+                uv: [[u0.0, u0.3, u0.2], [u1.0, u1.3, u1.2]],
+            },
+            Tri {
+                v: [m, b, c],
+                n: [nm, nb, nc],
+                surface: t.surface,
+                tag: t.tag,
+                split,
+                uv: [[u0.3, u0.1, u0.2], [u1.3, u1.1, u1.2]],
+            },
         ]
     }
 }
@@ -247,7 +266,7 @@ mod tests {
             DVec3::new(1.0, 1.0, 0.0),
             DVec3::new(0.0, 1.0, 0.0),
         ];
-        let t = |v| Tri { v, n: [Vec3::ZERO; 3], surface: 0, tag: 0, split: 0 };
+        let t = |v| Tri { v, n: [Vec3::ZERO; 3], surface: 0, tag: 0, split: 0, uv: [[Vec2::ZERO; 3]; 2] };
         (p, vec![t([0, 1, 2]), t([0, 2, 3])])
     }
 
@@ -333,7 +352,7 @@ mod tests {
                     let d = angles[((i + 1) % n) as usize] - angles[i as usize];
                     d.rem_euclid(std::f64::consts::TAU) < std::f64::consts::PI - 0.1
                 })
-                .map(|i| Tri { v: [0, i + 1, (i + 1) % n + 1], n: [Vec3::ZERO; 3], surface: 0, tag: 0, split: 0 })
+                .map(|i| Tri { v: [0, i + 1, (i + 1) % n + 1], n: [Vec3::ZERO; 3], surface: 0, tag: 0, split: 0, uv: [[Vec2::ZERO; 3]; 2] })
                 .collect();
             prop_assume!(!tris.is_empty());
             let (out, _) = uniform(&mut p, &tris, h, usize::MAX).unwrap();

@@ -7,9 +7,11 @@
 //! graph is walked iteratively with a visited set (a cycle passes the crate's validation). The whole
 //! import additionally runs under `catch_unwind`, so a panic left in the crate becomes an error.
 
+use super::texture::{Texture, TextureRef, Wrap};
 use super::uri::{self, Resolve, Target};
 use super::{
-    Camera, Material, Named, Projection, Scene, SceneError, SceneStats, Surface, SurfaceSource, MAX_REFLECTANCE,
+    Camera, Material, MaterialTextures, Named, Projection, Scene, SceneError, SceneStats, Surface, SurfaceSource,
+    MAX_REFLECTANCE,
 };
 use crate::color::{Radiance, Rgb};
 use glam::{DMat3, DMat4, DQuat, DVec3, Vec3};
@@ -32,6 +34,8 @@ pub struct ImportLimits {
     pub max_depth: usize,
     /// Camera instances.
     pub max_cameras: usize,
+    /// Pixels of any one texture image (checked from its header, before decoding).
+    pub max_texture_pixels: u64,
 }
 
 impl Default for ImportLimits {
@@ -42,6 +46,7 @@ impl Default for ImportLimits {
             max_nodes: 1_000_000,
             max_depth: 256,
             max_cameras: 1024,
+            max_texture_pixels: 64 << 20,
         }
     }
 }
@@ -121,6 +126,7 @@ fn import(bytes: &[u8], resolver: &dyn Resolve, file: &str, limits: &ImportLimit
         resolver,
         scene: Scene::new(),
         material_map: HashMap::new(),
+        texture_map: HashMap::new(),
         material_warnings: Vec::new(),
         dropped_normals: 0,
         ignored: Ignored::default(),
@@ -168,8 +174,8 @@ fn import(bytes: &[u8], resolver: &dyn Resolve, file: &str, limits: &ImportLimit
         if let Some(cam) = node.camera() {
             ctx.camera(&named, &cam, &world)?;
         }
-        if node.light().is_some() {
-            ctx.ignored.punctual_lights += 1;
+        if let Some(light) = node.light() {
+            ctx.light(&named, &light, &world);
         }
         for child in node.children().collect::<Vec<_>>().into_iter().rev() {
             stack.push((child, world, depth + 1));
@@ -232,7 +238,6 @@ struct Ignored {
     animations: bool,
     morph_targets: usize,
     skipped_points_lines: usize,
-    textured_materials: Vec<String>,
     orthographic_yfov_bad: usize,
 }
 
@@ -245,6 +250,8 @@ struct Importer<'a> {
     scene: Scene,
     /// glTF material index (None = default) → scene material index.
     material_map: HashMap<Option<usize>, usize>,
+    /// glTF image index → scene texture index.
+    texture_map: HashMap<usize, usize>,
     material_warnings: Vec<String>,
     dropped_normals: usize,
     ignored: Ignored,
@@ -255,6 +262,8 @@ struct Importer<'a> {
 enum Expect {
     Vec3F32,
     Index,
+    /// Texture coordinates: float, or normalised unsigned byte/short.
+    Uv,
 }
 
 impl<'a> Importer<'a> {
@@ -353,6 +362,11 @@ impl<'a> Importer<'a> {
                 matches!(a.data_type(), DataType::U8 | DataType::U16 | DataType::U32)
                     && a.dimensions() == Dimensions::Scalar
             }
+            Expect::Uv => {
+                a.dimensions() == Dimensions::Vec2
+                    && (a.data_type() == DataType::F32
+                        || (a.normalized() && matches!(a.data_type(), DataType::U8 | DataType::U16)))
+            }
         };
         if !type_ok {
             return Err(format!("has type {:?} {:?}, which this attribute cannot use", a.dimensions(), a.data_type()));
@@ -434,20 +448,84 @@ impl<'a> Importer<'a> {
                         emission.to_f32()
                     )));
                 }
-                if pbr.base_color_texture().is_some() || m.emissive_texture().is_some() {
-                    self.ignored.textured_materials.push(named.to_string());
-                }
+                let base_color =
+                    pbr.base_color_texture().and_then(|info| self.texture_ref(&named, "baseColorTexture", &info));
+                let emissive = m.emissive_texture().and_then(|info| self.texture_ref(&named, "emissiveTexture", &info));
                 Material {
                     source: Some(named),
                     reflectance,
                     emission: Radiance(emission),
                     double_sided: m.double_sided(),
+                    textures: MaterialTextures { base_color, emissive },
                 }
             }
         };
         let i = self.scene.add_material(mat);
         self.material_map.insert(m.index(), i);
         Ok(i)
+    }
+
+    /// The scene texture for a material's texture slot, decoding its image once. A texture that
+    /// cannot be used is a warning (the factor alone applies), not an error.
+    fn texture_ref(&mut self, material: &Named, slot: &str, info: &gltf::texture::Info) -> Option<TextureRef> {
+        let texture = info.texture();
+        let image = texture.source();
+        let index = match self.texture_map.get(&image.index()) {
+            Some(&i) => i,
+            None => match self.decode_image(&image) {
+                Ok(t) => {
+                    self.scene.textures.push(t);
+                    let i = self.scene.textures.len() - 1;
+                    self.texture_map.insert(image.index(), i);
+                    i
+                }
+                Err(reason) => {
+                    self.material_warnings.push(format!(
+                        "material {material}: {slot} (image {}) cannot be used, its factor alone applies: {reason}",
+                        image.index()
+                    ));
+                    return None;
+                }
+            },
+        };
+        let sampler = texture.sampler();
+        let wrap = |m: gltf::texture::WrappingMode| match m {
+            gltf::texture::WrappingMode::ClampToEdge => Wrap::Clamp,
+            gltf::texture::WrappingMode::MirroredRepeat => Wrap::Mirror,
+            gltf::texture::WrappingMode::Repeat => Wrap::Repeat,
+        };
+        let (transform, texcoord) = match info.texture_transform() {
+            Some(t) => (
+                TextureRef::transform_from(t.offset(), t.rotation(), t.scale()),
+                t.tex_coord().unwrap_or(info.tex_coord()),
+            ),
+            None => (TextureRef::IDENTITY, info.tex_coord()),
+        };
+        if texcoord > 1 || !transform.iter().flatten().all(|v| v.is_finite()) {
+            self.material_warnings.push(format!(
+                "material {material}: {slot} uses TEXCOORD_{texcoord} or a non-finite transform; its factor alone applies"
+            ));
+            return None;
+        }
+        Some(TextureRef { texture: index, texcoord, wrap: [wrap(sampler.wrap_s()), wrap(sampler.wrap_t())], transform })
+    }
+
+    /// Finds and decodes an image's bytes (a buffer view, a data: URI or a file beside the scene).
+    fn decode_image(&mut self, image: &gltf::image::Image) -> Result<Texture, String> {
+        let bytes = match image.source() {
+            gltf::image::Source::View { view, .. } => {
+                let buffer = view.buffer();
+                self.load_buffer(&buffer).map_err(|e| e.to_string())?;
+                let data = self.buffers[buffer.index()].as_deref().unwrap_or(&[]);
+                let end = view.offset().checked_add(view.length()).ok_or("bufferView range overflows")?;
+                data.get(view.offset()..end).ok_or("the image's bufferView runs past its buffer")?.to_vec()
+            }
+            gltf::image::Source::Uri { uri, .. } => match uri::parse(uri, self.limits.max_file_bytes)? {
+                Target::Data(d) => d,
+                Target::Relative(p) => self.resolver.fetch(&p, self.limits.max_file_bytes)?,
+            },
+        };
+        Texture::decode(&bytes, self.limits.max_texture_pixels)
     }
 
     fn mesh(&mut self, node: &Named, mesh: &gltf::Mesh, world: &DMat4) -> Result<(), SceneError> {
@@ -577,9 +655,61 @@ impl<'a> Importer<'a> {
                 }
             }
             self.scene.stats.triangles += triangles.len();
-            self.scene.surfaces.push(Surface { source, material, positions, normals, triangles });
+            // Texture coordinates, for the sets this primitive's material samples.
+            let textures = self.scene.materials[material].textures;
+            let mut uvs: [Option<Vec<glam::Vec2>>; 2] = [None, None];
+            for set in [textures.base_color, textures.emissive].into_iter().flatten().map(|t| t.texcoord) {
+                let set = set as usize;
+                if uvs[set].is_some() {
+                    continue;
+                }
+                let usable =
+                    prim.get(&gltf::Semantic::TexCoords(set as u32)).filter(|a| a.count() == vertex_count).is_some_and(
+                        |a| self.load_accessor_buffers(&a).is_ok() && self.check_accessor(&a, Expect::Uv).is_ok(),
+                    );
+                let buffers = &self.buffers;
+                let reader = prim.reader(|b| buffers.get(b.index()).and_then(|d| d.as_deref()));
+                let read = usable
+                    .then(|| reader.read_tex_coords(set as u32))
+                    .flatten()
+                    .map(|t| t.into_f32().map(glam::Vec2::from_array).collect::<Vec<_>>())
+                    .filter(|v| v.len() == vertex_count && v.iter().all(|p| p.is_finite()));
+                if read.is_none() {
+                    self.material_warnings.push(format!(
+                        "{location}: its material's texture needs TEXCOORD_{set}, which is missing or unusable; the factor alone applies"
+                    ));
+                }
+                uvs[set] = read;
+            }
+            self.scene.surfaces.push(Surface { source, material, positions, normals, triangles, uvs });
         }
         Ok(())
+    }
+
+    /// Point and spot lights become point sources; directional lights are skipped (a warning).
+    fn light(&mut self, node: &Named, light: &gltf::khr_lights_punctual::Light, world: &DMat4) {
+        let intensity = Rgb::from_f32(light.color()) * f64::from(light.intensity());
+        let position = world.transform_point3(DVec3::ZERO);
+        let axis = world.transform_vector3(DVec3::NEG_Z).normalize_or_zero();
+        let spot = match light.kind() {
+            gltf::khr_lights_punctual::Kind::Directional => {
+                self.ignored.punctual_lights += 1;
+                return;
+            }
+            gltf::khr_lights_punctual::Kind::Point => None,
+            gltf::khr_lights_punctual::Kind::Spot { inner_cone_angle, outer_cone_angle } => {
+                Some(super::Spot { axis: axis.as_vec3(), inner: inner_cone_angle, outer: outer_cone_angle })
+            }
+        };
+        let valid = intensity.is_finite()
+            && intensity.min_channel() >= 0.0
+            && position.is_finite()
+            && spot.is_none_or(|s| s.axis != glam::Vec3::ZERO && s.outer.is_finite() && s.inner.is_finite());
+        if !valid {
+            self.material_warnings.push(format!("node {node}: light with non-finite or negative values skipped"));
+            return;
+        }
+        self.scene.lights.push(super::PointLight { node: node.clone(), position: position.as_vec3(), intensity, spot });
     }
 
     fn camera(&mut self, node: &Named, cam: &gltf::Camera, world: &DMat4) -> Result<(), SceneError> {
@@ -646,16 +776,13 @@ impl<'a> Importer<'a> {
             ));
         }
         if ig.punctual_lights > 0 {
-            w.push(format!("{} KHR_lights_punctual light(s) ignored: only emissive surfaces emit", ig.punctual_lights));
+            w.push(format!(
+                "{} directional KHR_lights_punctual light(s) ignored: only point and spot lights and emissive surfaces emit",
+                ig.punctual_lights
+            ));
         }
         if ig.skins > 0 || ig.animations || ig.morph_targets > 0 {
             w.push("skins, morph targets and animations are ignored: the bind pose is rendered".into());
-        }
-        if !ig.textured_materials.is_empty() {
-            w.push(format!(
-                "textures are not applied (factors only) for material(s) {}",
-                ig.textured_materials.join(", ")
-            ));
         }
         if ig.orthographic_yfov_bad > 0 {
             w.push(format!("{} camera(s) with invalid parameters skipped", ig.orthographic_yfov_bad));

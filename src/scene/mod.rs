@@ -7,6 +7,7 @@
 
 mod error;
 mod gltf;
+pub mod texture;
 mod uri;
 
 pub use error::SceneError;
@@ -51,6 +52,15 @@ pub struct Material {
     pub emission: Radiance,
     /// Radiates and receives on both sides (glTF `doubleSided`).
     pub double_sided: bool,
+    /// Textures modulating the reflectance and emission factors.
+    pub textures: MaterialTextures,
+}
+
+/// A material's textures (glTF `baseColorTexture`, `emissiveTexture`).
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct MaterialTextures {
+    pub base_color: Option<texture::TextureRef>,
+    pub emissive: Option<texture::TextureRef>,
 }
 
 impl Material {
@@ -61,6 +71,7 @@ impl Material {
             reflectance: Rgb::splat(MAX_REFLECTANCE),
             emission: Radiance::default(),
             double_sided: false,
+            textures: MaterialTextures::default(),
         }
     }
 
@@ -108,6 +119,8 @@ pub struct Surface {
     pub normals: Option<Vec<Vec3>>,
     /// Counter-clockwise (front-facing) triangles as indices into `positions`; every index is in range.
     pub triangles: Vec<[u32; 3]>,
+    /// `TEXCOORD_0` and `TEXCOORD_1`, one per position, where the material's textures use them.
+    pub uvs: [Option<Vec<glam::Vec2>>; 2],
 }
 
 /// How a camera projects.
@@ -117,6 +130,40 @@ pub enum Projection {
     Perspective { yfov: f32, aspect: Option<f32>, znear: f32 },
     /// Half extents of the view volume in metres.
     Orthographic { xmag: f32, ymag: f32, znear: f32 },
+}
+
+/// A `KHR_lights_punctual` point or spot light: a point source of radiant intensity `I`
+/// (W/sr per channel; the file's candela, in the same photometric-as-radiometric convention as
+/// emissive strength in nits). It lights an element by `E = I cos θ / r²`.
+#[derive(Clone, Debug, PartialEq)]
+pub struct PointLight {
+    pub node: Named,
+    pub position: Vec3,
+    /// colour × intensity, W/sr.
+    pub intensity: Rgb,
+    pub spot: Option<Spot>,
+}
+
+/// A spot light's cone: full intensity within `inner`, none beyond `outer` (radians from `axis`),
+/// smooth in between as the glTF extension prescribes.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Spot {
+    pub axis: Vec3,
+    pub inner: f32,
+    pub outer: f32,
+}
+
+impl Spot {
+    /// The extension's angular attenuation for a unit direction `d` from the light.
+    pub fn falloff(&self, d: Vec3) -> f32 {
+        let (co, ci) = (self.outer.cos(), self.inner.cos());
+        let cd = self.axis.dot(d);
+        if ci - co <= 1e-6 {
+            return if cd >= co { 1.0 } else { 0.0 };
+        }
+        let t = ((cd - co) / (ci - co)).clamp(0.0, 1.0);
+        t * t
+    }
 }
 
 /// A view of the scene in world space (right-handed; the camera looks along `forward`).
@@ -192,6 +239,10 @@ pub struct Scene {
     pub materials: Vec<Material>,
     /// Camera instances in scene-graph order (depth first, children in file order).
     pub cameras: Vec<Camera>,
+    /// Decoded images that materials refer to.
+    pub textures: Vec<texture::Texture>,
+    /// Point and spot lights.
+    pub lights: Vec<PointLight>,
     pub stats: SceneStats,
     /// Non-fatal problems, in the order they were found.
     pub warnings: Vec<String>,
@@ -238,6 +289,7 @@ impl Scene {
             positions,
             normals: None,
             triangles,
+            uvs: [None, None],
         });
         Ok(index)
     }
@@ -301,8 +353,8 @@ impl Scene {
         }
     }
 
-    /// Number of surfaces whose material emits.
+    /// Number of surfaces whose material emits, plus point lights.
     pub fn emitter_count(&self) -> usize {
-        self.surfaces.iter().filter(|s| self.materials[s.material].is_emitter()).count()
+        self.surfaces.iter().filter(|s| self.materials[s.material].is_emitter()).count() + self.lights.len()
     }
 }

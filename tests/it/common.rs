@@ -19,6 +19,7 @@ pub fn material(rho: f64, emission: f64) -> Material {
         reflectance: Rgb::splat(rho),
         emission: Radiance(Rgb::splat(emission)),
         double_sided: false,
+        textures: Default::default(),
     }
 }
 

@@ -4,6 +4,7 @@ mod analytic;
 mod cli;
 mod closed;
 mod common;
+mod features;
 mod hard;
 mod import;
 mod reference;
