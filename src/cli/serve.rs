@@ -9,6 +9,7 @@ use hemirad::server::config::{self, parse_duration, parse_size, Config};
 use hemirad::server::Server;
 use std::io::{Read, Write};
 use std::net::{IpAddr, Ipv4Addr, Ipv6Addr, SocketAddr, TcpStream};
+use std::path::PathBuf;
 use std::time::Duration;
 
 #[derive(Clone, Copy, ValueEnum)]
@@ -42,9 +43,22 @@ pub struct ServeArgs {
     /// Largest request body (413 beyond it).
     #[arg(long, env = "HEMIRAD_MAX_BODY", default_value = "64M", value_parser = parse_size)]
     max_body: usize,
+    /// Keep jobs and results in this folder, so that a restarted server lists them again, serves
+    /// the same results and runs again the jobs it was solving (default: in memory only).
+    #[arg(long, env = "HEMIRAD_DATA_DIR")]
+    data_dir: Option<PathBuf>,
     /// Most triangles in an uploaded scene (422 beyond it).
     #[arg(long, env = "HEMIRAD_MAX_TRIANGLES", default_value_t = config::DEFAULT_MAX_TRIANGLES)]
     max_triangles: u64,
+    /// Most node instances in an uploaded scene's graph (422 beyond it).
+    #[arg(long, env = "HEMIRAD_MAX_NODES", default_value_t = config::DEFAULT_MAX_NODES)]
+    max_nodes: usize,
+    /// Deepest node nesting in an uploaded scene (422 beyond it).
+    #[arg(long, env = "HEMIRAD_MAX_DEPTH", default_value_t = config::DEFAULT_MAX_DEPTH)]
+    max_depth: usize,
+    /// Most camera instances in an uploaded scene (422 beyond it).
+    #[arg(long, env = "HEMIRAD_MAX_CAMERAS", default_value_t = config::DEFAULT_MAX_CAMERAS)]
+    max_cameras: usize,
     /// Largest element budget a job may ask for.
     #[arg(long, env = "HEMIRAD_MAX_ELEMENTS", default_value_t = config::DEFAULT_MAX_ELEMENTS)]
     max_elements: usize,
@@ -93,10 +107,14 @@ impl ServeArgs {
             request_timeout: self.request_timeout,
             shutdown_timeout: self.shutdown_timeout,
             image_cache_bytes: self.image_cache,
+            data_dir: self.data_dir.clone(),
             ..d
         };
         c.import.max_file_bytes = self.max_body as u64;
         c.import.max_triangles = self.max_triangles;
+        c.import.max_nodes = self.max_nodes;
+        c.import.max_depth = self.max_depth;
+        c.import.max_cameras = self.max_cameras;
         c.caps.max_width = self.max_image;
         c.caps.max_height = self.max_image;
         c.caps.max_elements = self.max_elements;
@@ -160,6 +178,7 @@ pub fn run(args: ServeArgs) -> Result<()> {
             workers = config.workers,
             queue = config.queue,
             max_body = config.max_body_bytes,
+            data_dir = config.data_dir.as_ref().map_or("(none: jobs in memory)".to_owned(), |d| d.display().to_string()),
             "hemirad serving; submit with POST http://{addr}/v1/jobs"
         );
         server.run(shutdown_signal()).await?;

@@ -6,6 +6,9 @@
 use crate::pipeline::Caps;
 use crate::scene::ImportLimits;
 use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::sync::atomic::AtomicBool;
+use std::sync::Arc;
 use std::time::Duration;
 
 /// Where the service listens by default outside a container (the image sets `0.0.0.0:8080`).
@@ -22,6 +25,13 @@ pub const DEFAULT_RETENTION_SECS: u64 = 3600;
 pub const DEFAULT_MAX_BODY_BYTES: usize = 64 << 20;
 /// Triangles in an uploaded scene as instanced by its nodes.
 pub const DEFAULT_MAX_TRIANGLES: u64 = 2_000_000;
+/// Node instances visited in an uploaded scene's graph: a file that instances a subtree many times
+/// can describe far more nodes than it contains.
+pub const DEFAULT_MAX_NODES: usize = 100_000;
+/// Deepest node nesting accepted; real scenes nest a few dozen levels at most.
+pub const DEFAULT_MAX_DEPTH: usize = 256;
+/// Camera instances in an uploaded scene; a job renders one of them.
+pub const DEFAULT_MAX_CAMERAS: usize = 1024;
 /// Element budget a job may ask for. Memory is O(elements) (one form-factor row at a time):
 /// `hemirad render --elements 200000 --hemicube 32 --max-shots 5` peaks at 88 MB resident, about
 /// 0.4 KiB per element, and a stored job adds two snapshot arrays of 24 bytes per element.
@@ -76,6 +86,20 @@ pub struct Config {
     pub image_cache_bytes: usize,
     /// Advised wait after a 503 for a full queue.
     pub retry_after: Duration,
+    /// Where jobs and results are kept across restarts; `None`: in memory only.
+    pub data_dir: Option<PathBuf>,
+    /// Faults injected by tests.
+    pub faults: Faults,
+}
+
+/// Faults a test can inject to see the service survive them. No flag or environment variable sets
+/// these: they exist for the test suite alone, and every one is off by default.
+#[derive(Clone, Debug, Default)]
+pub struct Faults {
+    /// While set, every write to the data directory fails as a full disk would (`ENOSPC`).
+    pub disk_full: Arc<AtomicBool>,
+    /// When set, the next solve to start panics after its first shot (and clears the flag).
+    pub panic_next_solve: Arc<AtomicBool>,
 }
 
 /// The machine's core count (1 when it cannot be told).
@@ -98,6 +122,9 @@ impl Default for Config {
             import: ImportLimits {
                 max_file_bytes: max_body_bytes as u64,
                 max_triangles: DEFAULT_MAX_TRIANGLES,
+                max_nodes: DEFAULT_MAX_NODES,
+                max_depth: DEFAULT_MAX_DEPTH,
+                max_cameras: DEFAULT_MAX_CAMERAS,
                 ..ImportLimits::default()
             },
             caps: Caps {
@@ -113,6 +140,8 @@ impl Default for Config {
             shutdown_timeout: Duration::from_secs(DEFAULT_SHUTDOWN_TIMEOUT_SECS),
             image_cache_bytes: DEFAULT_IMAGE_CACHE_BYTES,
             retry_after: Duration::from_secs(DEFAULT_RETRY_AFTER_SECS),
+            data_dir: None,
+            faults: Faults::default(),
         }
     }
 }

@@ -48,6 +48,9 @@ pub enum ApiError {
     StoreFull { capacity: usize, retry_after: Duration },
     #[error("the server is shutting down and accepts no new jobs")]
     Draining,
+    /// The data directory failed a write. The cause (paths, OS error) is logged, not sent.
+    #[error("the server cannot store jobs at the moment (its data directory failed a write); retry later")]
+    Storage { cause: String, retry_after: Duration },
     /// Something that is our fault. The message is logged, not sent.
     #[error("internal error: {0}")]
     Internal(String),
@@ -98,7 +101,7 @@ impl ApiError {
             | ApiError::Unprocessable(_)
             | ApiError::IdempotencyMismatch { .. } => StatusCode::UNPROCESSABLE_ENTITY,
             ApiError::NotReady { .. } => StatusCode::CONFLICT,
-            ApiError::QueueFull { .. } | ApiError::StoreFull { .. } | ApiError::Draining => {
+            ApiError::QueueFull { .. } | ApiError::StoreFull { .. } | ApiError::Draining | ApiError::Storage { .. } => {
                 StatusCode::SERVICE_UNAVAILABLE
             }
             ApiError::Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
@@ -122,13 +125,16 @@ impl ApiError {
             ApiError::QueueFull { .. } => "queue-full",
             ApiError::StoreFull { .. } => "store-full",
             ApiError::Draining => "shutting-down",
+            ApiError::Storage { .. } => "storage-unavailable",
             ApiError::Internal(_) => "internal",
         }
     }
 
     fn retry_after(&self) -> Option<Duration> {
         match self {
-            ApiError::QueueFull { retry_after, .. } | ApiError::StoreFull { retry_after, .. } => Some(*retry_after),
+            ApiError::QueueFull { retry_after, .. }
+            | ApiError::StoreFull { retry_after, .. }
+            | ApiError::Storage { retry_after, .. } => Some(*retry_after),
             ApiError::NotReady { retry_after, .. } => *retry_after,
             ApiError::Draining => Some(Duration::from_secs(1)),
             _ => None,
@@ -181,6 +187,8 @@ impl IntoResponse for ApiError {
     fn into_response(self) -> axum::response::Response {
         if let ApiError::Internal(cause) = &self {
             tracing::error!(%cause, "internal error");
+        } else if let ApiError::Storage { cause, .. } = &self {
+            tracing::error!(%cause, "storage error");
         } else if self.status().is_server_error() {
             tracing::warn!(error = %self, "request refused");
         } else {

@@ -7,7 +7,7 @@
 
 use super::config::Config;
 use super::error::ApiError;
-use super::job::{JobId, JobRecord, Snapshot};
+use super::job::{JobRecord, Results, Snapshot};
 use super::wire::ImageQuery;
 use crate::output::{self, Display, Exposure, Format};
 use crate::pipeline::{Prepared, Timings};
@@ -56,13 +56,19 @@ impl View {
         Ok(View { format, width, height, display: Display { exposure, tonemap } })
     }
 
-    /// A strong validator for this view of snapshot `version` of job `id`.
-    pub fn etag(&self, id: JobId, version: u64) -> String {
+    /// The view a plain request (no query) gets: what a finished job keeps as its result.
+    pub fn default_for(format: Format, job: &JobRecord, config: &Config) -> Result<View, ApiError> {
+        View::resolve(format, &ImageQuery::default(), job, config)
+    }
+
+    /// A strong validator for this view of snapshot `version` of `job` (of its current attempt:
+    /// a job started over after a restart numbers its snapshots from 1 again).
+    pub fn etag(&self, job: &JobRecord, version: u64) -> String {
         let fmt = match self.format {
             Format::Png => "png",
             Format::Exr => "exr",
         };
-        let mut tag = format!("\"{id}-s{version}-{fmt}-{}x{}", self.width, self.height);
+        let mut tag = format!("\"{}-s{version}-{fmt}-{}x{}", snapshot_tag(job), self.width, self.height);
         // EXR is linear radiance: the display transform does not change its bytes.
         if self.format == Format::Png {
             match self.display.exposure {
@@ -74,6 +80,21 @@ impl View {
         tag.push('"');
         tag
     }
+}
+
+/// The part of a validator that names a job's attempt: its id, and the attempt once it was started
+/// over.
+pub fn snapshot_tag(job: &JobRecord) -> String {
+    if job.attempt == 0 {
+        job.id.to_string()
+    } else {
+        format!("{}-a{}", job.id, job.attempt)
+    }
+}
+
+/// The validator of a report of snapshot `version`.
+pub fn report_etag(job: &JobRecord, version: u64) -> String {
+    format!("\"{}-s{version}-report\"", snapshot_tag(job))
 }
 
 /// Encoded images by ETag, bounded in bytes; the oldest entry goes first.
@@ -175,6 +196,43 @@ impl Renderer {
         let bytes = Bytes::from(encoded);
         self.cache().put(tag.to_owned(), bytes.clone());
         Ok(bytes)
+    }
+
+    /// A finished job's results: the default PNG and EXR views of its last snapshot (rendered
+    /// once, encoded twice, and cached as downloads would be) and its report.
+    pub async fn results(
+        &self,
+        job: &JobRecord,
+        model: Arc<Prepared>,
+        snap: Arc<Snapshot>,
+        config: &Config,
+    ) -> Result<Results, ApiError> {
+        let png_view = View::default_for(Format::Png, job, config)?;
+        let exr_view = View::default_for(Format::Exr, job, config)?;
+        let (png_tag, exr_tag) = (png_view.etag(job, snap.version), exr_view.etag(job, snap.version));
+        let (m, s) = (model.clone(), snap.clone());
+        let (png, exr) = self
+            .offload(move || {
+                let size = (png_view.width, png_view.height);
+                let img = m.render(&s.display, Some(size));
+                let png = output::encode(&img, Format::Png, &png_view.display)?;
+                let exr = if (exr_view.width, exr_view.height) == size {
+                    output::encode(&img, Format::Exr, &exr_view.display)?
+                } else {
+                    let img = m.render(&s.display, Some((exr_view.width, exr_view.height)));
+                    output::encode(&img, Format::Exr, &exr_view.display)?
+                };
+                Ok::<_, output::OutputError>((Bytes::from(png), Bytes::from(exr)))
+            })
+            .await?
+            .map_err(|e| ApiError::Internal(e.to_string()))?;
+        {
+            let mut cache = self.cache();
+            cache.put(png_tag, png.clone());
+            cache.put(exr_tag, exr.clone());
+        }
+        let report = self.report(model, snap.clone()).await?;
+        Ok(Results { snapshot: snap, png, exr, report })
     }
 
     /// The CLI's report for `snap` as JSON. While the solve runs, `stop_reason` is `null`.

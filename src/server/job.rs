@@ -6,6 +6,8 @@
 use crate::color::Rgb;
 use crate::pipeline::JobSettings;
 use crate::solver::{Energy, Progress, StopReason};
+use axum::body::Bytes;
+use std::sync::Arc;
 use std::time::{Duration, SystemTime};
 use uuid::Uuid;
 
@@ -151,6 +153,9 @@ pub struct JobRecord {
     /// The `x-request-id` of the submission, for finding it in logs.
     pub request_id: Option<String>,
     pub idempotency: Option<(String, Fingerprint)>,
+    /// How many times a restarted server has started this job over (0: never). Part of image
+    /// validators, so a snapshot of one attempt is never taken for the same-numbered one of another.
+    pub attempt: u32,
 }
 
 impl JobRecord {
@@ -173,6 +178,7 @@ impl JobRecord {
             reason: None,
             request_id: None,
             idempotency: None,
+            attempt: 0,
         }
     }
 }
@@ -194,4 +200,68 @@ pub struct Snapshot {
     pub max_row_sum: f64,
     /// Set on the last snapshot of a solve.
     pub stop: Option<StopReason>,
+}
+
+/// How a submission's body was sent.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum SourceKind {
+    /// `model/gltf-binary`.
+    Glb,
+    /// `model/gltf+json` with `data:` URIs.
+    Gltf,
+    /// `multipart/form-data`: the scene and the files it refers to.
+    Multipart,
+}
+
+/// A submission as it arrived: what a durable store keeps, so that a restarted server can rebuild
+/// the job's model from it (import and meshing are deterministic).
+#[derive(Clone, Debug)]
+pub struct Source {
+    pub kind: SourceKind,
+    /// The scene's name in messages.
+    pub file: String,
+    pub scene: Bytes,
+    /// The files a multipart scene refers to, by the name its URIs use.
+    pub parts: Vec<(String, Bytes)>,
+}
+
+impl Source {
+    /// Bytes held.
+    pub fn len(&self) -> usize {
+        self.scene.len() + self.parts.iter().map(|(n, b)| n.len() + b.len()).sum::<usize>()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+}
+
+/// What a finished job leaves: its final snapshot and the default view of it as served.
+#[derive(Clone, Debug)]
+pub struct Results {
+    pub snapshot: Arc<Snapshot>,
+    pub png: Bytes,
+    pub exr: Bytes,
+    pub report: Bytes,
+}
+
+/// One of a finished job's stored outputs.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum ResultKind {
+    Png,
+    Exr,
+    Report,
+}
+
+impl ResultKind {
+    pub const ALL: [ResultKind; 3] = [ResultKind::Png, ResultKind::Exr, ResultKind::Report];
+
+    /// Its file name in a job's folder.
+    pub fn file_name(self) -> &'static str {
+        match self {
+            ResultKind::Png => "image.png",
+            ResultKind::Exr => "image.exr",
+            ResultKind::Report => "report.json",
+        }
+    }
 }

@@ -8,13 +8,21 @@
 //!
 //! Admission is one counter of active (queued or running) jobs, refused at `queue + workers`, so a
 //! full server answers 503 at once instead of queueing without bound.
+//!
+//! With a durable store, a job's state changes are written as they happen (from blocking threads),
+//! and a job that ends writes its results before its final state. Jobs that shutdown interrupts,
+//! and jobs whose results could not be written, are left on disk as they were, so the next start
+//! runs them again ([`Manager::requeue`]); their model is rebuilt from the kept submission when a
+//! worker takes them.
 
 use super::config::Config;
 use super::error::ApiError;
-use super::job::{Fingerprint, JobId, JobRecord, JobState, Snapshot};
+use super::images::Renderer;
+use super::job::{Fingerprint, JobId, JobRecord, JobState, Snapshot, Source};
 use super::metrics::{Metrics, StateLabel};
 use super::solve;
 use super::store::{InsertError, JobStore};
+use super::upload;
 use crate::pipeline::Prepared;
 use crate::solver::{CancelToken, StopReason};
 use std::collections::HashMap;
@@ -46,6 +54,8 @@ pub struct Manager {
     store: Arc<dyn JobStore>,
     metrics: Arc<Metrics>,
     pool: rayon::ThreadPool,
+    /// Renders a finished job's results for a durable store.
+    renderer: Arc<Renderer>,
     /// One permit per job that may solve at once; tokio's semaphore is fair, so the queue is FIFO.
     slots: Arc<Semaphore>,
     /// Jobs queued or running.
@@ -56,6 +66,16 @@ pub struct Manager {
     shutdown: CancellationToken,
     draining: AtomicBool,
     tracker: TaskTracker,
+}
+
+/// How a job's solve ended, before it is recorded.
+enum Outcome {
+    /// The solver returned its last snapshot.
+    Solved(Arc<Snapshot>),
+    /// Cancelled before the solve started.
+    Cancelled,
+    /// The job could not run; the reason is for the client.
+    Failed(String),
 }
 
 fn panic_message(p: &(dyn std::any::Any + Send)) -> String {
@@ -70,6 +90,7 @@ impl Manager {
         config: Arc<Config>,
         store: Arc<dyn JobStore>,
         metrics: Arc<Metrics>,
+        renderer: Arc<Renderer>,
         shutdown: CancellationToken,
     ) -> Result<Arc<Manager>, String> {
         let pool = rayon::ThreadPoolBuilder::new()
@@ -86,6 +107,7 @@ impl Manager {
             store,
             metrics,
             pool,
+            renderer,
             active: AtomicUsize::new(0),
             running: AtomicUsize::new(0),
             live: Mutex::new(HashMap::new()),
@@ -123,12 +145,15 @@ impl Manager {
         self.active.load(Ordering::SeqCst) < self.capacity()
     }
 
-    /// Queues a job. `fingerprint` identifies the request for `Idempotency-Key` replays.
+    /// Queues a job. `fingerprint` identifies the request for `Idempotency-Key` replays; `source`
+    /// is the submission, which a durable store keeps. Writes to a durable store: call from a
+    /// blocking thread (inside the runtime, which runs the job's driver).
     pub fn submit(
         self: &Arc<Self>,
         record: JobRecord,
         model: Arc<Prepared>,
         fingerprint: Option<Fingerprint>,
+        source: Option<Source>,
     ) -> Result<Submitted, ApiError> {
         if self.is_draining() {
             return Err(ApiError::Draining);
@@ -139,7 +164,7 @@ impl Manager {
             return Err(ApiError::QueueFull { capacity: self.config.queue, retry_after: self.config.retry_after });
         }
         let id = record.id;
-        let inserted = match self.store.insert(record, model.clone()) {
+        let inserted = match self.store.insert(record, model.clone(), source.as_ref()) {
             Ok(r) => r,
             Err(e) => {
                 self.active.fetch_sub(1, Ordering::SeqCst);
@@ -158,18 +183,40 @@ impl Manager {
                         self.metrics.rejected_full.inc();
                         Err(ApiError::StoreFull { capacity, retry_after: self.config.retry_after })
                     }
+                    InsertError::Storage(e) => {
+                        self.metrics.storage_errors.inc();
+                        Err(ApiError::Storage { cause: e.0, retry_after: self.config.retry_after })
+                    }
                 };
             }
         };
-        let (status_tx, status_rx) = watch::channel(inserted.clone());
+        self.metrics.submitted.inc();
+        self.start_driver(inserted.clone(), Some(model));
+        tracing::info!(job = %id, "job queued");
+        Ok(Submitted::New(inserted))
+    }
+
+    /// Queues again the jobs a durable store found unfinished at startup, oldest first. They were
+    /// accepted once, so they are admitted even beyond the queue's capacity.
+    pub fn requeue(self: &Arc<Self>, ids: &[JobId]) {
+        for &id in ids {
+            let Some(record) = self.store.get(id) else { continue };
+            self.active.fetch_add(1, Ordering::SeqCst);
+            self.metrics.requeued.inc();
+            tracing::info!(job = %id, attempt = record.attempt, "job queued again after a restart");
+            self.start_driver(record, None);
+        }
+    }
+
+    /// Follows a stored job with a driver task; `model: None` rebuilds it when the job starts.
+    fn start_driver(self: &Arc<Self>, record: Arc<JobRecord>, model: Option<Arc<Prepared>>) {
+        let id = record.id;
+        let (status_tx, status_rx) = watch::channel(record);
         let token = self.shutdown.child_token();
         self.live().insert(id, Live { cancel: token.clone(), status: status_rx });
-        self.metrics.submitted.inc();
         let span = tracing::info_span!("job", id = %id);
         let this = self.clone();
         self.tracker.spawn(async move { this.drive(id, model, token, status_tx).await }.instrument(span));
-        tracing::info!(job = %id, "job queued");
-        Ok(Submitted::New(inserted))
     }
 
     /// Asks a queued or running job to stop. Returns the job as stored and whether it was still
@@ -185,7 +232,8 @@ impl Manager {
         self.store.get(id).map(|r| (r, was_live))
     }
 
-    /// Cancels a job if needed and deletes it with its results.
+    /// Cancels a job if needed and deletes it with its results (a blocking call with a durable
+    /// store).
     pub fn delete(&self, id: JobId) -> bool {
         if let Some(l) = self.live().get(&id) {
             l.cancel.cancel();
@@ -218,7 +266,10 @@ impl Manager {
             tokio::select! {
                 _ = self.shutdown.cancelled() => return,
                 _ = tokio::time::sleep(period) => {
-                    let gone = self.store.expire(SystemTime::now());
+                    let store = self.store.clone();
+                    let gone = tokio::task::spawn_blocking(move || store.expire(SystemTime::now()))
+                        .await
+                        .unwrap_or_default();
                     if !gone.is_empty() {
                         tracing::info!(count = gone.len(), "expired finished jobs");
                     }
@@ -227,9 +278,33 @@ impl Manager {
         }
     }
 
-    /// Changes the stored record and tells the job's followers.
+    /// Changes the stored record and tells the job's followers. Only for changes that stay in
+    /// memory (progress); state changes go through [`Manager::transition`].
     fn update(&self, id: JobId, status: &watch::Sender<Arc<JobRecord>>, mut change: impl FnMut(&mut JobRecord)) {
         if let Some(r) = self.store.update(id, &mut change) {
+            status.send_replace(r);
+        }
+    }
+
+    /// Changes the stored record from a blocking thread (a durable store writes state changes) and
+    /// tells the job's followers. `keep_on_disk: false` changes only the copy in memory.
+    async fn transition(
+        &self,
+        id: JobId,
+        status: &watch::Sender<Arc<JobRecord>>,
+        keep_on_disk: bool,
+        mut change: impl FnMut(&mut JobRecord) + Send + 'static,
+    ) {
+        let store = self.store.clone();
+        let mut work = move || {
+            if keep_on_disk {
+                store.update(id, &mut change)
+            } else {
+                store.update_in_memory(id, &mut change)
+            }
+        };
+        let r = if self.store.durable() { tokio::task::spawn_blocking(work).await.ok().flatten() } else { work() };
+        if let Some(r) = r {
             status.send_replace(r);
         }
     }
@@ -245,24 +320,27 @@ impl Manager {
         self.metrics.shots.inc_by(new_shots);
     }
 
-    fn finish(
+    async fn finish(
         &self,
         id: JobId,
         status: &watch::Sender<Arc<JobRecord>>,
         state: JobState,
         stop: Option<StopReason>,
         reason: Option<String>,
+        keep_on_disk: bool,
     ) {
         let now = SystemTime::now();
-        self.update(id, status, |r| {
+        let logged = reason.clone();
+        self.transition(id, status, keep_on_disk, move |r| {
             r.state = state;
             r.stop = stop;
             r.reason = reason.clone();
             r.finished = Some(now);
             r.expires = Some(now + r.retention);
-        });
+        })
+        .await;
         self.metrics.finished.get_or_create(&StateLabel { state: state.as_str().into() }).inc();
-        tracing::info!(state = state.as_str(), reason = reason.as_deref().unwrap_or(""), "job finished");
+        tracing::info!(state = state.as_str(), reason = logged.as_deref().unwrap_or(""), "job finished");
     }
 
     fn cancel_reason(&self) -> String {
@@ -273,10 +351,15 @@ impl Manager {
         }
     }
 
+    /// Whether a cancelled job was stopped by shutdown and will run again at the next start.
+    fn resumes_after_restart(&self) -> bool {
+        self.shutdown.is_cancelled() && self.store.durable()
+    }
+
     async fn drive(
         self: Arc<Self>,
         id: JobId,
-        model: Arc<Prepared>,
+        model: Option<Arc<Prepared>>,
         token: CancellationToken,
         status: watch::Sender<Arc<JobRecord>>,
     ) {
@@ -285,45 +368,126 @@ impl Manager {
             _ = token.cancelled() => None,
             p = self.slots.clone().acquire_owned() => p.ok(),
         };
-        match permit {
-            None => self.finish(id, &status, JobState::Cancelled, None, Some(self.cancel_reason())),
+        let outcome = match permit {
+            None => Outcome::Cancelled,
             Some(permit) => {
                 self.running.fetch_add(1, Ordering::SeqCst);
-                self.solve(id, model, &token, &status).await;
+                let outcome = self.solve(id, model, &token, &status).await;
                 self.running.fetch_sub(1, Ordering::SeqCst);
+                // The next job may start while this one's results are written.
                 drop(permit);
+                outcome
             }
-        }
+        };
+        self.conclude(id, &status, outcome).await;
         self.live().remove(&id);
         self.active.fetch_sub(1, Ordering::SeqCst);
         // Dropping `status` closes the job's channel: event streams send the final state and end.
     }
 
+    /// Records how a job ended; with a durable store, writes its results first.
+    async fn conclude(&self, id: JobId, status: &watch::Sender<Arc<JobRecord>>, outcome: Outcome) {
+        match outcome {
+            Outcome::Cancelled => {
+                let resumes = self.resumes_after_restart();
+                let reason = self.cancel_reason();
+                self.finish(id, status, JobState::Cancelled, None, Some(reason), !resumes).await;
+            }
+            Outcome::Failed(reason) => self.finish(id, status, JobState::Failed, None, Some(reason), true).await,
+            Outcome::Solved(last) => {
+                let stop = last.stop.unwrap_or(StopReason::Cancelled);
+                self.publish(id, status, last.clone());
+                let state = JobState::from_stop(stop);
+                let reason = (state == JobState::Cancelled).then(|| self.cancel_reason());
+                let keep = if state == JobState::Cancelled && self.resumes_after_restart() {
+                    tracing::info!("interrupted by shutdown; the job runs again at the next start");
+                    false
+                } else if self.store.durable() {
+                    self.save_results(id, last).await
+                } else {
+                    true
+                };
+                self.finish(id, status, state, Some(stop), reason, keep).await;
+            }
+        }
+    }
+
+    /// Renders and writes a finished job's results; `false` if they could not be kept (the job
+    /// then finishes in memory only, and a restart runs it again).
+    async fn save_results(&self, id: JobId, last: Arc<Snapshot>) -> bool {
+        let (Some(record), Some(model)) = (self.store.get(id), self.store.model(id)) else { return false };
+        let results = match self.renderer.results(&record, model, last, &self.config).await {
+            Ok(r) => r,
+            Err(e) => {
+                tracing::error!(error = %e, "cannot render the job's results; it stays in memory only");
+                return false;
+            }
+        };
+        let store = self.store.clone();
+        match tokio::task::spawn_blocking(move || store.put_results(id, &results)).await {
+            Ok(Ok(())) => true,
+            Ok(Err(e)) => {
+                self.metrics.storage_errors.inc();
+                tracing::error!(error = %e, "cannot write the job's results; they stay in memory and a restart runs the job again");
+                false
+            }
+            Err(e) => {
+                tracing::error!(error = %e, "writing the job's results failed");
+                false
+            }
+        }
+    }
+
+    /// The job's model: the one it was submitted with, or one rebuilt from its kept submission.
+    async fn model(&self, id: JobId, model: Option<Arc<Prepared>>) -> Result<Arc<Prepared>, String> {
+        if let Some(m) = model.or_else(|| self.store.model(id)) {
+            return Ok(m);
+        }
+        let Some(record) = self.store.get(id) else { return Err("the job was deleted".into()) };
+        let (store, config) = (self.store.clone(), self.config.clone());
+        let built = tokio::task::spawn_blocking(move || upload::rebuild(&*store, id, &record.settings, &config))
+            .await
+            .map_err(|e| format!("rebuilding the scene failed: {e}"))??;
+        let model = Arc::new(built);
+        self.store.set_model(id, model.clone());
+        Ok(model)
+    }
+
     async fn solve(
         &self,
         id: JobId,
-        model: Arc<Prepared>,
+        model: Option<Arc<Prepared>>,
         token: &CancellationToken,
         status: &watch::Sender<Arc<JobRecord>>,
-    ) {
+    ) -> Outcome {
         if token.is_cancelled() {
-            self.finish(id, status, JobState::Cancelled, None, Some(self.cancel_reason()));
-            return;
+            return Outcome::Cancelled;
         }
-        self.update(id, status, |r| {
+        let started = SystemTime::now();
+        self.transition(id, status, true, move |r| {
             r.state = JobState::Running;
-            r.started = Some(SystemTime::now());
-        });
+            r.started = Some(started);
+        })
+        .await;
+        let model = match self.model(id, model).await {
+            Ok(m) => m,
+            Err(reason) => {
+                tracing::error!(%reason, "cannot rebuild the job's scene");
+                return Outcome::Failed(format!("the job could not be restored after a restart: {reason}"));
+            }
+        };
         tracing::info!("solving");
         let cancel = CancelToken::new();
         let (snap_tx, mut snap_rx) = watch::channel::<Option<Arc<Snapshot>>>(None);
         let (done_tx, mut done_rx) = oneshot::channel();
         {
             let (cancel, interval, span) = (cancel.clone(), self.config.snapshot_interval, tracing::Span::current());
+            let inject_panic = self.config.faults.panic_next_solve.swap(false, Ordering::SeqCst);
             self.pool.spawn(move || {
                 let _entered = span.enter();
-                let result =
-                    std::panic::catch_unwind(AssertUnwindSafe(|| solve::run(&model, &cancel, interval, &snap_tx)));
+                let result = std::panic::catch_unwind(AssertUnwindSafe(|| {
+                    solve::run(&model, &cancel, interval, &snap_tx, inject_panic)
+                }));
                 // The driver may be gone only if the runtime is shutting down; nothing to tell then.
                 let _ = done_tx.send(result.map_err(|p| panic_message(&*p)));
             });
@@ -350,22 +514,14 @@ impl Manager {
         };
         self.metrics.solve_seconds.observe(started.elapsed().as_secs_f64());
         match outcome {
-            Ok(Ok(last)) => {
-                let stop = last.stop.unwrap_or(StopReason::Cancelled);
-                self.publish(id, status, last);
-                let state = JobState::from_stop(stop);
-                let reason = (state == JobState::Cancelled).then(|| self.cancel_reason());
-                self.finish(id, status, state, Some(stop), reason);
-            }
+            Ok(Ok(last)) => Outcome::Solved(last),
             Ok(Err(panic)) => {
                 tracing::error!(%panic, "the solve panicked");
-                let reason = "internal error: the solve failed (the server log has the details)".to_owned();
-                self.finish(id, status, JobState::Failed, None, Some(reason));
+                Outcome::Failed("internal error: the solve failed (the server log has the details)".to_owned())
             }
             Err(_) => {
                 tracing::error!("the solver thread ended without an answer");
-                let reason = "internal error: the solver thread ended without an answer".to_owned();
-                self.finish(id, status, JobState::Failed, None, Some(reason));
+                Outcome::Failed("internal error: the solver thread ended without an answer".to_owned())
             }
         }
     }

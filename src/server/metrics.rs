@@ -40,6 +40,10 @@ pub struct Metrics {
     /// Wall-clock seconds per solve.
     pub solve_seconds: Histogram,
     pub rejected_full: Counter,
+    /// Jobs a durable store found unfinished at startup and queued again.
+    pub requeued: Counter,
+    /// Writes to the data directory that failed.
+    pub storage_errors: Counter,
     pub sse_clients: Gauge,
     pub http_requests: Family<RouteLabels, Counter>,
 }
@@ -70,6 +74,10 @@ impl Metrics {
             "Submissions refused because the queue or store was full",
             rejected_full.clone(),
         );
+        let requeued = Counter::default();
+        registry.register("hemirad_jobs_requeued", "Unfinished jobs queued again after a restart", requeued.clone());
+        let storage_errors = Counter::default();
+        registry.register("hemirad_storage_errors", "Failed writes to the data directory", storage_errors.clone());
         let sse_clients = Gauge::default();
         registry.register("hemirad_sse_clients", "Open event streams", sse_clients.clone());
         let http_requests = Family::<RouteLabels, Counter>::default();
@@ -77,7 +85,19 @@ impl Metrics {
         for st in JobState::ALL {
             jobs.get_or_create(&StateLabel { state: st.as_str().into() }).set(0);
         }
-        Metrics { registry, jobs, submitted, finished, shots, solve_seconds, rejected_full, sse_clients, http_requests }
+        Metrics {
+            registry,
+            jobs,
+            submitted,
+            finished,
+            shots,
+            solve_seconds,
+            rejected_full,
+            requeued,
+            storage_errors,
+            sse_clients,
+            http_requests,
+        }
     }
 
     /// Sets the per-state gauges from `counts` (in [`JobState::ALL`] order) and encodes everything.

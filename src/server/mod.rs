@@ -9,7 +9,8 @@
 //! * [`manager`] — admission, the bounded FIFO queue, the solver pool, cancellation, expiry;
 //!   [`solve`] — the job body that runs on the pool and publishes snapshots.
 //! * [`store`] — the [`JobStore`](store::JobStore) interface and its in-memory implementation;
-//!   [`job`] — ids, states, records, snapshots.
+//!   [`disk`] — the durable one behind `--data-dir` (atomic files, recovery at startup);
+//!   [`job`] — ids, states, records, snapshots, submissions and results.
 //! * [`images`] — rendering and encoding snapshots on request, and reports; [`events`] — SSE.
 //! * [`metrics`] — Prometheus counters; [`config`] — every limit, with its default.
 //!
@@ -18,6 +19,7 @@
 //! tokio's blocking threads (bounded by a semaphore).
 
 pub mod config;
+pub mod disk;
 pub mod error;
 pub mod events;
 pub mod images;
@@ -33,6 +35,7 @@ pub mod wire;
 pub use config::Config;
 pub use routes::app;
 
+use job::JobId;
 use std::future::{Future, IntoFuture};
 use std::net::SocketAddr;
 use std::sync::{Arc, OnceLock};
@@ -47,12 +50,14 @@ pub struct AppState {
     pub config: Arc<Config>,
     pub store: Arc<dyn JobStore>,
     pub manager: Arc<manager::Manager>,
-    pub renderer: images::Renderer,
+    pub renderer: Arc<images::Renderer>,
     pub metrics: Arc<metrics::Metrics>,
     /// Cancelled when shutdown begins: ends event streams and, through child tokens, every job.
     pub shutdown: CancellationToken,
     /// Bounds concurrent imports (parse and mesh) on the blocking threads.
     pub imports: Arc<Semaphore>,
+    /// Held while a restored job's model is rebuilt, so concurrent requests rebuild it once.
+    pub restoring: tokio::sync::Mutex<()>,
 }
 
 pub type Shared = Arc<AppState>;
@@ -67,28 +72,34 @@ pub enum ServerError {
         #[source]
         source: std::io::Error,
     },
+    #[error("data directory: {0}")]
+    DataDir(String),
     #[error(transparent)]
     Io(#[from] std::io::Error),
 }
 
 impl AppState {
-    /// State with an in-memory store.
+    /// State with an in-memory store (`config.data_dir` is not looked at).
     pub fn new(config: Config) -> Result<Shared, ServerError> {
         let store = Arc::new(MemoryStore::new(config.max_jobs));
-        AppState::with_store(config, store)
+        AppState::with_store(config, store, &[])
     }
 
-    /// State over any store.
-    pub fn with_store(config: Config, store: Arc<dyn JobStore>) -> Result<Shared, ServerError> {
+    /// State over any store; `requeue` are the store's unfinished jobs to queue again (call inside
+    /// a tokio runtime if there are any).
+    pub fn with_store(config: Config, store: Arc<dyn JobStore>, requeue: &[JobId]) -> Result<Shared, ServerError> {
         config.validate().map_err(ServerError::Config)?;
         let config = Arc::new(config);
         let metrics = Arc::new(metrics::Metrics::new());
         let shutdown = CancellationToken::new();
-        let manager = manager::Manager::new(config.clone(), store.clone(), metrics.clone(), shutdown.clone())
-            .map_err(ServerError::Config)?;
-        let renderer = images::Renderer::new(&config).map_err(ServerError::Config)?;
+        let renderer = Arc::new(images::Renderer::new(&config).map_err(ServerError::Config)?);
+        let manager =
+            manager::Manager::new(config.clone(), store.clone(), metrics.clone(), renderer.clone(), shutdown.clone())
+                .map_err(ServerError::Config)?;
+        manager.requeue(requeue);
         Ok(Arc::new(AppState {
             imports: Arc::new(Semaphore::new(config.workers.max(2))),
+            restoring: tokio::sync::Mutex::new(()),
             config,
             store,
             manager,
@@ -99,6 +110,32 @@ impl AppState {
     }
 }
 
+/// Opens the store `config` asks for: in memory, or the data directory (recovering what it holds,
+/// off the async threads). Returns it with the unfinished jobs to queue again.
+pub async fn open_store(config: &Config) -> Result<(Arc<dyn JobStore>, Vec<JobId>), ServerError> {
+    let Some(dir) = config.data_dir.clone() else {
+        return Ok((Arc::new(MemoryStore::new(config.max_jobs)), Vec::new()));
+    };
+    let (capacity, faults) = (config.max_jobs, config.faults.clone());
+    let t = Instant::now();
+    let shown = dir.display().to_string();
+    let (store, recovery) = tokio::task::spawn_blocking(move || disk::FileStore::open(&dir, capacity, faults))
+        .await
+        .map_err(|e| ServerError::DataDir(format!("opening it failed: {e}")))?
+        .map_err(|e| ServerError::DataDir(e.0))?;
+    tracing::info!(
+        dir = %shown,
+        jobs = recovery.jobs,
+        requeued = recovery.requeue.len(),
+        quarantined = recovery.quarantined.len(),
+        partial_files = recovery.partial_files,
+        deleted = recovery.deleted,
+        ms = t.elapsed().as_millis() as u64,
+        "data directory opened"
+    );
+    Ok((Arc::new(store), recovery.requeue))
+}
+
 /// A bound listener and the service's state, ready to run.
 pub struct Server {
     listener: tokio::net::TcpListener,
@@ -106,10 +143,13 @@ pub struct Server {
 }
 
 impl Server {
-    /// Validates `config`, starts the thread pools and binds the listening socket.
+    /// Validates `config`, opens its store (recovering a data directory), starts the thread pools
+    /// and binds the listening socket.
     pub async fn bind(config: Config) -> Result<Server, ServerError> {
+        config.validate().map_err(ServerError::Config)?;
         let addr = config.listen;
-        let state = AppState::new(config)?;
+        let (store, requeue) = open_store(&config).await?;
+        let state = AppState::with_store(config, store, &requeue)?;
         let listener =
             tokio::net::TcpListener::bind(addr).await.map_err(|source| ServerError::Bind { addr, source })?;
         Ok(Server { listener, state })

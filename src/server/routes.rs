@@ -6,14 +6,15 @@
 
 use super::error::{self, ApiError};
 use super::events;
-use super::images::View;
-use super::job::{JobId, JobRecord, JobState};
+use super::images::{self as imgs, View};
+use super::job::{JobId, JobRecord, JobState, ResultKind, Snapshot};
 use super::manager::Submitted;
 use super::upload;
 use super::wire::{self, DryRunView, Health, ImageQuery, JobList, JobView, ListQuery, Readiness, SettingsInput};
 use super::Shared;
 use crate::output::Format;
-use axum::body::Body;
+use crate::pipeline::Prepared;
+use axum::body::{Body, Bytes};
 use axum::extract::{DefaultBodyLimit, FromRequestParts, MatchedPath, Path, Query, Request, State};
 use axum::http::request::Parts;
 use axum::http::{header, HeaderMap, HeaderName, HeaderValue, Method, StatusCode, Uri};
@@ -107,6 +108,15 @@ impl<T: DeserializeOwned, S: Send + Sync> FromRequestParts<S> for Params<T> {
             .map(|q| Params(q.0))
             .map_err(|e| ApiError::Unprocessable(format!("invalid query parameters: {}", e.body_text())))
     }
+}
+
+/// Runs store work that may touch the disk: on a blocking thread if the store is durable, here if
+/// it is only memory.
+async fn blocking<T: Send + 'static>(st: &Shared, work: impl FnOnce() -> T + Send + 'static) -> Result<T, ApiError> {
+    if !st.store.durable() {
+        return Ok(work());
+    }
+    tokio::task::spawn_blocking(work).await.map_err(|e| ApiError::Internal(format!("a storage task failed: {e}")))
 }
 
 fn job_id(raw: &str) -> Result<JobId, ApiError> {
@@ -209,6 +219,8 @@ async fn submit(State(st): State<Shared>, req: Request) -> Result<Response, ApiE
     }
 
     let mut up = upload::read(req, &query, st.config.max_body_bytes).await?;
+    // A durable store keeps the submission itself, to rebuild the job after a restart.
+    let source = (!dry_run && st.store.durable()).then(|| up.source());
     if let Some(key) = &key {
         if let Some((existing, fp)) = st.store.by_idempotency_key(key) {
             if fp != up.fingerprint {
@@ -257,7 +269,10 @@ async fn submit(State(st): State<Shared>, req: Request) -> Result<Response, ApiE
     let mut record = JobRecord::new(settings, summary, st.config.retention);
     record.request_id = request_id;
     record.idempotency = key.map(|k| (k, fingerprint));
-    match st.manager.submit(record, Arc::new(prepared), Some(fingerprint))? {
+    let manager = st.manager.clone();
+    let submitted =
+        blocking(&st, move || manager.submit(record, Arc::new(prepared), Some(fingerprint), source)).await??;
+    match submitted {
         Submitted::New(r) => Ok(accepted(&r, false)),
         Submitted::Replayed(r) => Ok(accepted(&r, true)),
     }
@@ -303,7 +318,8 @@ async fn cancel_job(State(st): State<Shared>, Path(id): Path<String>) -> Result<
 
 async fn delete_job(State(st): State<Shared>, Path(id): Path<String>) -> Result<Response, ApiError> {
     let id = job_id(&id)?;
-    if st.manager.delete(id) {
+    let manager = st.manager.clone();
+    if blocking(&st, move || manager.delete(id)).await? {
         Ok(StatusCode::NO_CONTENT.into_response())
     } else {
         Err(ApiError::NoSuchJob(id.to_string()))
@@ -328,26 +344,104 @@ fn no_snapshot(r: &JobRecord) -> ApiError {
     }
 }
 
-async fn image(st: Shared, id: &str, format: Format, q: ImageQuery, headers: HeaderMap) -> Result<Response, ApiError> {
-    let id = job_id(id)?;
-    let gone = || ApiError::NoSuchJob(id.to_string());
-    let r = st.store.get(id).ok_or_else(gone)?;
-    let view = View::resolve(format, &q, &r, &st.config)?;
-    let snap = st.store.snapshot(id).ok_or_else(|| no_snapshot(&r))?;
-    let tag = view.etag(id, snap.version);
-    if not_modified(&headers, &tag) {
-        return Ok(not_modified_response(&tag));
+/// A finished job's stored result of `kind`, when the store keeps one (a durable store does).
+async fn stored(st: &Shared, r: &JobRecord, kind: ResultKind) -> Option<Bytes> {
+    if !(r.state.is_terminal() && st.store.durable()) {
+        return None;
     }
-    let model = st.store.model(id).ok_or_else(gone)?;
-    let version = snap.version;
-    let bytes = st.renderer.image(&tag, model, snap, view).await?;
+    let (store, id) = (st.store.clone(), r.id);
+    tokio::task::spawn_blocking(move || store.result(id, kind)).await.ok().flatten()
+}
+
+/// The snapshot and model that views and reports are made from. A finished job that a restarted
+/// server restored has neither in memory: they are rebuilt from what the store kept, once, by the
+/// first request that needs them.
+async fn view_inputs(st: &Shared, r: &JobRecord) -> Result<(Arc<Snapshot>, Arc<Prepared>), ApiError> {
+    let id = r.id;
+    let gone = || ApiError::NoSuchJob(id.to_string());
+    let restorable = r.state.is_terminal() && st.store.durable() && r.snapshot > 0;
+    if !restorable || (st.store.snapshot(id).is_some() && st.store.model(id).is_some()) {
+        let snap = st.store.snapshot(id).ok_or_else(|| no_snapshot(r))?;
+        let model = st.store.model(id).ok_or_else(gone)?;
+        return Ok((snap, model));
+    }
+    let _one_at_a_time = st.restoring.lock().await;
+    if let (Some(snap), Some(model)) = (st.store.snapshot(id), st.store.model(id)) {
+        return Ok((snap, model));
+    }
+    let permit =
+        st.imports.clone().acquire_owned().await.map_err(|_| ApiError::Internal("import permits closed".into()))?;
+    let (store, config, settings) = (st.store.clone(), st.config.clone(), r.settings.clone());
+    let rebuilt = tokio::task::spawn_blocking(move || {
+        let out = (|| {
+            let snap = store.final_snapshot(id).map_err(|e| e.to_string())?.ok_or("its final snapshot was not kept")?;
+            let model =
+                store.model(id).map_or_else(|| upload::rebuild(&*store, id, &settings, &config).map(Arc::new), Ok)?;
+            Ok::<_, String>((snap, model))
+        })();
+        drop(permit);
+        out
+    })
+    .await
+    .map_err(|e| ApiError::Internal(format!("rebuilding a restored job panicked: {e}")))?;
+    match rebuilt {
+        Ok((snap, model)) => {
+            if st.store.get(id).is_none() {
+                return Err(gone());
+            }
+            st.store.set_model(id, model.clone());
+            st.store.put_snapshot(id, snap.clone());
+            Ok((snap, model))
+        }
+        Err(reason) => {
+            tracing::warn!(job = %id, %reason, "cannot rebuild a restored job's views");
+            Err(ApiError::NotReady {
+                detail: format!("this view of the job cannot be made after the server restarted: {reason}"),
+                retry_after: None,
+            })
+        }
+    }
+}
+
+fn image_response(format: Format, id: JobId, tag: &str, version: u64, bytes: Bytes) -> Response {
     let ext = if format == Format::Png { "png" } else { "exr" };
     let mut res = ([(header::CONTENT_TYPE, format.mime())], bytes).into_response();
-    set(&mut res, header::ETAG, &tag);
+    set(&mut res, header::ETAG, tag);
     set(&mut res, header::CACHE_CONTROL, "no-cache");
     set(&mut res, header::CONTENT_DISPOSITION, &format!("inline; filename=\"{id}.{ext}\""));
     set(&mut res, HeaderName::from_static("hemirad-snapshot"), &version.to_string());
-    Ok(res)
+    res
+}
+
+async fn image(st: Shared, id: &str, format: Format, q: ImageQuery, headers: HeaderMap) -> Result<Response, ApiError> {
+    let id = job_id(id)?;
+    let r = st.store.get(id).ok_or_else(|| ApiError::NoSuchJob(id.to_string()))?;
+    let view = View::resolve(format, &q, &r, &st.config)?;
+    // A finished job's default view is its stored result, byte for byte, across restarts.
+    if r.state.is_terminal() && st.store.durable() && view == View::default_for(format, &r, &st.config)? {
+        let tag = view.etag(&r, r.snapshot);
+        if not_modified(&headers, &tag) {
+            return Ok(not_modified_response(&tag));
+        }
+        let kind = if format == Format::Png { ResultKind::Png } else { ResultKind::Exr };
+        if let Some(bytes) = stored(&st, &r, kind).await {
+            return Ok(image_response(format, id, &tag, r.snapshot, bytes));
+        }
+    }
+    if let Some(snap) = st.store.snapshot(id) {
+        let tag = view.etag(&r, snap.version);
+        if not_modified(&headers, &tag) {
+            return Ok(not_modified_response(&tag));
+        }
+    }
+    let (snap, model) = view_inputs(&st, &r).await?;
+    let tag = view.etag(&r, snap.version);
+    if not_modified(&headers, &tag) {
+        return Ok(not_modified_response(&tag));
+    }
+    let version = snap.version;
+    let bytes = st.renderer.image(&tag, model, snap, view).await?;
+    Ok(image_response(format, id, &tag, version, bytes))
 }
 
 async fn image_png(
@@ -370,19 +464,29 @@ async fn image_exr(
 
 async fn report(State(st): State<Shared>, Path(id): Path<String>, headers: HeaderMap) -> Result<Response, ApiError> {
     let id = job_id(&id)?;
-    let gone = || ApiError::NoSuchJob(id.to_string());
-    let r = st.store.get(id).ok_or_else(gone)?;
-    let snap = st.store.snapshot(id).ok_or_else(|| no_snapshot(&r))?;
-    let tag = format!("\"{id}-s{}-report\"", snap.version);
+    let r = st.store.get(id).ok_or_else(|| ApiError::NoSuchJob(id.to_string()))?;
+    let respond = |tag: &str, json: Bytes| {
+        let mut res = ([(header::CONTENT_TYPE, "application/json")], json).into_response();
+        set(&mut res, header::ETAG, tag);
+        set(&mut res, header::CACHE_CONTROL, "no-cache");
+        res
+    };
+    if r.state.is_terminal() && st.store.durable() {
+        let tag = imgs::report_etag(&r, r.snapshot);
+        if not_modified(&headers, &tag) {
+            return Ok(not_modified_response(&tag));
+        }
+        if let Some(json) = stored(&st, &r, ResultKind::Report).await {
+            return Ok(respond(&tag, json));
+        }
+    }
+    let (snap, model) = view_inputs(&st, &r).await?;
+    let tag = imgs::report_etag(&r, snap.version);
     if not_modified(&headers, &tag) {
         return Ok(not_modified_response(&tag));
     }
-    let model = st.store.model(id).ok_or_else(gone)?;
     let json = st.renderer.report(model, snap).await?;
-    let mut res = ([(header::CONTENT_TYPE, "application/json")], json).into_response();
-    set(&mut res, header::ETAG, &tag);
-    set(&mut res, header::CACHE_CONTROL, "no-cache");
-    Ok(res)
+    Ok(respond(&tag, json))
 }
 
 async fn events(State(st): State<Shared>, Path(id): Path<String>) -> Result<Response, ApiError> {
@@ -401,6 +505,10 @@ async fn healthz() -> Json<Health> {
 async fn readyz(State(st): State<Shared>) -> Result<Json<Readiness>, ApiError> {
     if st.manager.is_draining() {
         return Err(ApiError::Draining);
+    }
+    let store = st.store.clone();
+    if let Err(e) = blocking(&st, move || store.health()).await? {
+        return Err(ApiError::Storage { cause: e.0, retry_after: st.config.retry_after });
     }
     if !st.manager.has_room() {
         return Err(ApiError::QueueFull { capacity: st.config.queue, retry_after: st.config.retry_after });

@@ -19,6 +19,8 @@ struct Publisher<'a> {
     interval: Duration,
     last: Instant,
     version: u64,
+    /// Test fault: panic after the first shot.
+    panic: bool,
 }
 
 impl Publisher<'_> {
@@ -47,6 +49,10 @@ impl Publisher<'_> {
 
 impl Observer for Publisher<'_> {
     fn on_shot(&mut self, solver: &Solver<'_>) {
+        if self.panic {
+            // Only `Faults::panic_next_solve` gets here: a test of how a failing solve is contained.
+            panic!("injected fault: the solve panics after shot {}", solver.progress().shots);
+        }
         if self.last.elapsed() >= self.interval {
             self.publish(solver);
         }
@@ -55,9 +61,16 @@ impl Observer for Publisher<'_> {
 
 /// Solves `prepared` until a stop condition or `cancel`, publishing a snapshot at the start and at
 /// most every `interval`; returns the final snapshot (with its stop reason), which is not sent.
-pub fn run(prepared: &Prepared, cancel: &CancelToken, interval: Duration, out: &SnapshotSender) -> Arc<Snapshot> {
+/// `inject_panic` (a test fault) makes it panic after the first shot.
+pub fn run(
+    prepared: &Prepared,
+    cancel: &CancelToken,
+    interval: Duration,
+    out: &SnapshotSender,
+    inject_panic: bool,
+) -> Arc<Snapshot> {
     let mut solver = Solver::new(&prepared.mesh, prepared.settings.solver());
-    let mut publisher = Publisher { out, interval, last: Instant::now(), version: 0 };
+    let mut publisher = Publisher { out, interval, last: Instant::now(), version: 0, panic: inject_panic };
     // The emission-only state (plus the ambient term) is a picture too: publish it at once.
     publisher.publish(&solver);
     let stop = solver.run(cancel, &mut publisher);

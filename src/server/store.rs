@@ -9,8 +9,9 @@
 //! Methods are synchronous and must return quickly (no waiting on other requests): handlers call
 //! them from async code and the manager calls them between solver snapshots.
 
-use super::job::{Fingerprint, JobId, JobRecord, Snapshot};
+use super::job::{Fingerprint, JobId, JobRecord, ResultKind, Results, Snapshot, Source};
 use crate::pipeline::Prepared;
+use axum::body::Bytes;
 use std::collections::{BTreeMap, HashMap};
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::SystemTime;
@@ -24,35 +25,88 @@ pub enum InsertError {
     /// The idempotency key already names a job.
     #[error("the idempotency key is already used by job {existing}")]
     KeyTaken { existing: JobId, fingerprint: Fingerprint },
+    /// A durable store could not write the job (the message names the file and the OS error).
+    #[error(transparent)]
+    Storage(#[from] StoreError),
 }
 
+/// A durable store's failure to read or write, with the file and the cause.
+#[derive(Debug, Error, PartialEq, Eq, Clone)]
+#[error("{0}")]
+pub struct StoreError(pub String);
+
 /// Storage of job records, their models and their latest snapshots.
+///
+/// In a durable store the methods documented as *IO* read or write files: call them from a
+/// blocking thread, never from async code directly. The others only touch memory.
 pub trait JobStore: Send + Sync {
-    /// Adds a job with its model. At capacity, the finished job that finished first is evicted to
-    /// make room; if no job is finished, the insert fails.
-    fn insert(&self, job: JobRecord, model: Arc<Prepared>) -> Result<Arc<JobRecord>, InsertError>;
+    /// Adds a job with its model (*IO*: a durable store writes `source` and the record first, and
+    /// refuses the job if it cannot). At capacity, the finished job that finished first is evicted
+    /// to make room; if no job is finished, the insert fails.
+    fn insert(
+        &self,
+        job: JobRecord,
+        model: Arc<Prepared>,
+        source: Option<&Source>,
+    ) -> Result<Arc<JobRecord>, InsertError>;
     fn get(&self, id: JobId) -> Option<Arc<JobRecord>>;
     /// All jobs, oldest first.
     fn list(&self) -> Vec<Arc<JobRecord>>;
     /// Changes a record in place (bumping its revision) and returns the new version; `None` if the
-    /// job is gone.
+    /// job is gone. *IO* when the change touches what a durable store keeps (state, times, reason,
+    /// retention); progress and snapshot numbers alone stay in memory.
     fn update(&self, id: JobId, change: &mut dyn FnMut(&mut JobRecord)) -> Option<Arc<JobRecord>>;
+    /// Like [`update`](Self::update), but a durable store leaves the record on disk as it was: for
+    /// a job whose results could not be written, or that shutdown interrupted, so that the next
+    /// start runs it again.
+    fn update_in_memory(&self, id: JobId, change: &mut dyn FnMut(&mut JobRecord)) -> Option<Arc<JobRecord>>;
     /// Replaces the job's snapshot (ignored if the job is gone).
     fn put_snapshot(&self, id: JobId, snapshot: Arc<Snapshot>);
     fn snapshot(&self, id: JobId) -> Option<Arc<Snapshot>>;
-    /// The meshed scene, for rendering and reports.
+    /// The meshed scene, for rendering and reports; `None` for a job restored from disk whose
+    /// model has not been rebuilt yet.
     fn model(&self, id: JobId) -> Option<Arc<Prepared>>;
+    /// Gives a job its (rebuilt) model.
+    fn set_model(&self, id: JobId, model: Arc<Prepared>);
     /// The job an idempotency key names, and the fingerprint of its submission.
     fn by_idempotency_key(&self, key: &str) -> Option<(JobId, Fingerprint)>;
-    /// Deletes a job and everything stored with it.
+    /// Deletes a job and everything stored with it (*IO*).
     fn remove(&self, id: JobId) -> Option<Arc<JobRecord>>;
-    /// Deletes every job whose expiry time has passed; returns their ids.
+    /// Deletes every job whose expiry time has passed; returns their ids (*IO*).
     fn expire(&self, now: SystemTime) -> Vec<JobId>;
+
+    /// Whether jobs outlive the process. A durable store wants [`put_results`](Self::put_results)
+    /// before a job's terminal state, and keeps each submission's [`Source`].
+    fn durable(&self) -> bool {
+        false
+    }
+    /// The submission a job was made from, if the store keeps it (*IO*).
+    fn source(&self, _id: JobId) -> Result<Option<Source>, StoreError> {
+        Ok(None)
+    }
+    /// Keeps a finished job's outputs (*IO*); called before its terminal state is recorded, so a
+    /// job recorded as finished always has them.
+    fn put_results(&self, _id: JobId, _results: &Results) -> Result<(), StoreError> {
+        Ok(())
+    }
+    /// One of a finished job's kept outputs, byte for byte as first served (*IO*).
+    fn result(&self, _id: JobId, _kind: ResultKind) -> Option<Bytes> {
+        None
+    }
+    /// A finished job's kept final snapshot (*IO*).
+    fn final_snapshot(&self, _id: JobId) -> Result<Option<Arc<Snapshot>>, StoreError> {
+        Ok(None)
+    }
+    /// Whether the store can take new jobs; the reason if not (*IO*: a durable store whose last
+    /// write failed tries a small one again, at most once a second).
+    fn health(&self) -> Result<(), StoreError> {
+        Ok(())
+    }
 }
 
 struct Entry {
     record: Arc<JobRecord>,
-    model: Arc<Prepared>,
+    model: Option<Arc<Prepared>>,
     snapshot: Option<Arc<Snapshot>>,
 }
 
@@ -76,9 +130,17 @@ impl Inner {
 }
 
 /// Jobs in memory, behind one mutex that is only ever held for a map operation and an `Arc` clone.
+/// The durable store keeps its index in one of these too.
 pub struct MemoryStore {
     capacity: usize,
     inner: Mutex<Inner>,
+}
+
+/// What [`MemoryStore::add`] did.
+pub(crate) struct Added {
+    pub record: Arc<JobRecord>,
+    /// The finished job evicted to make room.
+    pub evicted: Option<JobId>,
 }
 
 impl MemoryStore {
@@ -92,10 +154,15 @@ impl MemoryStore {
         // insert or remove), so a poisoned lock is still usable.
         self.inner.lock().unwrap_or_else(|p| p.into_inner())
     }
-}
 
-impl JobStore for MemoryStore {
-    fn insert(&self, job: JobRecord, model: Arc<Prepared>) -> Result<Arc<JobRecord>, InsertError> {
+    /// Adds a job, evicting the first-finished job at capacity; `bounded: false` (jobs restored
+    /// from disk, which were accepted once already) skips the capacity check.
+    pub(crate) fn add(
+        &self,
+        job: JobRecord,
+        model: Option<Arc<Prepared>>,
+        bounded: bool,
+    ) -> Result<Added, InsertError> {
         let mut g = self.lock();
         let mut evicted = None;
         if let Some((key, _)) = &job.idempotency {
@@ -103,7 +170,7 @@ impl JobStore for MemoryStore {
                 return Err(InsertError::KeyTaken { existing, fingerprint });
             }
         }
-        if g.jobs.len() >= self.capacity {
+        if bounded && g.jobs.len() >= self.capacity {
             let oldest_finished = g
                 .jobs
                 .values()
@@ -121,8 +188,29 @@ impl JobStore for MemoryStore {
         }
         g.jobs.insert(record.id, Entry { record: record.clone(), model, snapshot: None });
         drop(g);
+        let evicted_id = evicted.as_ref().map(|e| e.record.id);
         drop(evicted);
-        Ok(record)
+        Ok(Added { record, evicted: evicted_id })
+    }
+
+    /// Whether the store holds more jobs than its capacity, and if so the first-finished one.
+    pub(crate) fn over_capacity(&self) -> Option<JobId> {
+        let g = self.lock();
+        if g.jobs.len() <= self.capacity {
+            return None;
+        }
+        g.jobs.values().filter(|e| e.record.state.is_terminal()).min_by_key(|e| e.record.finished).map(|e| e.record.id)
+    }
+}
+
+impl JobStore for MemoryStore {
+    fn insert(
+        &self,
+        job: JobRecord,
+        model: Arc<Prepared>,
+        _source: Option<&Source>,
+    ) -> Result<Arc<JobRecord>, InsertError> {
+        self.add(job, Some(model), true).map(|a| a.record)
     }
 
     fn get(&self, id: JobId) -> Option<Arc<JobRecord>> {
@@ -143,6 +231,10 @@ impl JobStore for MemoryStore {
         Some(e.record.clone())
     }
 
+    fn update_in_memory(&self, id: JobId, change: &mut dyn FnMut(&mut JobRecord)) -> Option<Arc<JobRecord>> {
+        self.update(id, change)
+    }
+
     fn put_snapshot(&self, id: JobId, snapshot: Arc<Snapshot>) {
         if let Some(e) = self.lock().jobs.get_mut(&id) {
             e.snapshot = Some(snapshot);
@@ -154,7 +246,13 @@ impl JobStore for MemoryStore {
     }
 
     fn model(&self, id: JobId) -> Option<Arc<Prepared>> {
-        self.lock().jobs.get(&id).map(|e| e.model.clone())
+        self.lock().jobs.get(&id).and_then(|e| e.model.clone())
+    }
+
+    fn set_model(&self, id: JobId, model: Arc<Prepared>) {
+        if let Some(e) = self.lock().jobs.get_mut(&id) {
+            e.model = Some(model);
+        }
     }
 
     fn by_idempotency_key(&self, key: &str) -> Option<(JobId, Fingerprint)> {
@@ -210,14 +308,14 @@ mod tests {
     fn full_stores_evict_the_first_finished_job_and_refuse_when_none_is() {
         let m = model();
         let store = MemoryStore::new(2);
-        let a = store.insert(record(&m, None), m.clone()).unwrap().id;
-        let b = store.insert(record(&m, Some("k")), m.clone()).unwrap().id;
-        let e = store.insert(record(&m, None), m.clone()).unwrap_err();
+        let a = store.insert(record(&m, None), m.clone(), None).unwrap().id;
+        let b = store.insert(record(&m, Some("k")), m.clone(), None).unwrap().id;
+        let e = store.insert(record(&m, None), m.clone(), None).unwrap_err();
         assert_eq!(e, InsertError::Full { capacity: 2 });
         let now = SystemTime::now();
         finish(&store, b, now);
         finish(&store, a, now + Duration::from_secs(1));
-        let c = store.insert(record(&m, None), m.clone()).unwrap().id;
+        let c = store.insert(record(&m, None), m.clone(), None).unwrap().id;
         assert!(store.get(b).is_none(), "b finished first and goes first");
         assert!(store.by_idempotency_key("k").is_none(), "its key goes with it");
         assert_eq!(store.list().iter().map(|r| r.id).collect::<Vec<_>>(), vec![a, c]);
@@ -227,9 +325,9 @@ mod tests {
     fn keys_are_unique_revisions_grow_and_expiry_removes_jobs() {
         let m = model();
         let store = MemoryStore::new(8);
-        let a = store.insert(record(&m, Some("k")), m.clone()).unwrap();
+        let a = store.insert(record(&m, Some("k")), m.clone(), None).unwrap();
         assert_eq!(a.revision, 0);
-        match store.insert(record(&m, Some("k")), m.clone()) {
+        match store.insert(record(&m, Some("k")), m.clone(), None) {
             Err(InsertError::KeyTaken { existing, fingerprint }) => {
                 assert_eq!(existing, a.id);
                 assert_eq!(fingerprint, [7; 32]);

@@ -11,7 +11,7 @@
 
 use super::config::Config;
 use super::error::ApiError;
-use super::job::{Fingerprint, SceneSummary};
+use super::job::{Fingerprint, SceneSummary, Source, SourceKind};
 use super::wire::SettingsInput;
 use crate::pipeline::{self, JobSettings, Prepared};
 use crate::scene::{self, MapResolver, NoExternal, Resolve};
@@ -46,10 +46,14 @@ impl Files {
 
 /// A submission, read but not yet parsed as glTF.
 pub struct Upload {
+    pub kind: SourceKind,
     /// The scene's name in messages.
     pub file: String,
     pub scene: Bytes,
     pub files: Files,
+    /// The multipart file parts as sent (shared with `files`' copy only until the upload is
+    /// dropped), kept so that a durable store can save the submission.
+    pub parts: Vec<(String, Bytes)>,
     /// Settings from a multipart `settings` part.
     pub settings: Option<SettingsInput>,
     /// Identifies the request for `Idempotency-Key`: media type, query, parts and bytes.
@@ -121,21 +125,55 @@ pub async fn read(req: Request, query: &str, limit: usize) -> Result<Upload, Api
     let mut hash = Sha256::new();
     feed(&mut hash, kind.as_bytes());
     feed(&mut hash, query.as_bytes());
-    let (file, scene, files, settings) = match kind.as_str() {
+    let (source_kind, file, scene, files, parts, settings) = match kind.as_str() {
         GLB | GLTF => {
             let body = read_limited(req.into_body(), limit).await?;
             feed(&mut hash, &body);
-            let name = if kind == GLB { "upload.glb" } else { "upload.gltf" };
-            (name.to_owned(), body, Files::None, None)
+            let (k, name) =
+                if kind == GLB { (SourceKind::Glb, "upload.glb") } else { (SourceKind::Gltf, "upload.gltf") };
+            (k, name.to_owned(), body, Files::None, Vec::new(), None)
         }
-        MULTIPART => read_multipart(req, &mut hash, limit).await?,
+        MULTIPART => {
+            let (file, scene, files, parts, settings) = read_multipart(req, &mut hash, limit).await?;
+            (SourceKind::Multipart, file, scene, files, parts, settings)
+        }
         "" => return Err(ApiError::UnsupportedMediaType { got: "(none)".into() }),
         other => return Err(ApiError::UnsupportedMediaType { got: other.to_owned() }),
     };
     if scene.is_empty() {
         return Err(ApiError::Scene(crate::scene::SceneError::Parse { file, reason: "the file is empty".into() }));
     }
-    Ok(Upload { file, scene, files, settings, fingerprint: hash.finalize().into() })
+    Ok(Upload { kind: source_kind, file, scene, files, parts, settings, fingerprint: hash.finalize().into() })
+}
+
+impl Upload {
+    /// The submission as a durable store keeps it (cheap: the bytes are shared).
+    pub fn source(&self) -> Source {
+        Source { kind: self.kind, file: self.file.clone(), scene: self.scene.clone(), parts: self.parts.clone() }
+    }
+
+    /// An upload rebuilt from a kept submission, to import it again.
+    pub fn from_source(source: Source) -> Result<Upload, String> {
+        let files = match source.kind {
+            SourceKind::Glb | SourceKind::Gltf => Files::None,
+            SourceKind::Multipart => {
+                let mut map = MapResolver::new();
+                for (name, bytes) in &source.parts {
+                    map.insert(name, bytes.to_vec()).map_err(|reason| format!("file part {name:?}: {reason}"))?;
+                }
+                Files::Parts(map)
+            }
+        };
+        Ok(Upload {
+            kind: source.kind,
+            file: source.file,
+            scene: source.scene,
+            files,
+            parts: Vec::new(),
+            settings: None,
+            fingerprint: [0; 32],
+        })
+    }
 }
 
 fn multipart_error(e: axum::extract::multipart::MultipartError, limit: usize) -> ApiError {
@@ -150,7 +188,7 @@ async fn read_multipart(
     req: Request,
     hash: &mut Sha256,
     limit: usize,
-) -> Result<(String, Bytes, Files, Option<SettingsInput>), ApiError> {
+) -> Result<(String, Bytes, Files, Vec<(String, Bytes)>, Option<SettingsInput>), ApiError> {
     let mut form = Multipart::from_request(req, &())
         .await
         .map_err(|e| ApiError::BadRequest(format!("malformed multipart/form-data request: {}", e.body_text())))?;
@@ -158,6 +196,7 @@ async fn read_multipart(
     let mut settings = None;
     let mut files = MapResolver::new();
     let mut names = std::collections::HashSet::new();
+    let mut kept = Vec::new();
     let mut parts = 0usize;
     while let Some(field) = form.next_field().await.map_err(|e| multipart_error(e, limit))? {
         parts += 1;
@@ -194,6 +233,7 @@ async fn read_multipart(
                 files
                     .insert(&path, bytes.to_vec())
                     .map_err(|reason| ApiError::Unprocessable(format!("file part {path:?}: {reason}")))?;
+                kept.push((path, bytes));
             }
         }
     }
@@ -202,13 +242,14 @@ async fn read_multipart(
             "the multipart upload has no part named `scene` (the .gltf or .glb file)".into(),
         ));
     };
-    Ok((file, bytes, Files::Parts(files), settings))
+    Ok((file, bytes, Files::Parts(files), kept, settings))
 }
 
 /// Imports and meshes an upload (CPU work: call from a blocking thread). The upload's bytes are
 /// dropped when this returns; only the mesh stays.
 pub fn prepare(upload: Upload, settings: &JobSettings, config: &Config) -> Result<(Prepared, SceneSummary), ApiError> {
-    let Upload { file, scene: bytes, files, .. } = upload;
+    let Upload { file, scene: bytes, files, parts, .. } = upload;
+    drop(parts);
     let t = Instant::now();
     let scene = scene::load_slice(&bytes, files.resolver(), &file, &config.import).map_err(ApiError::Scene)?;
     let import_seconds = t.elapsed().as_secs_f64();
@@ -217,4 +258,17 @@ pub fn prepare(upload: Upload, settings: &JobSettings, config: &Config) -> Resul
     let prepared = pipeline::prepare(scene, settings, &config.caps, import_seconds)?;
     let summary = SceneSummary::of(&prepared, &file);
     Ok((prepared, summary))
+}
+
+/// Rebuilds a stored job's model from the submission the store kept (CPU and IO work: call from a
+/// blocking thread). Import and meshing are deterministic, so this is the model the job had.
+pub fn rebuild(
+    store: &dyn super::store::JobStore,
+    id: super::job::JobId,
+    settings: &JobSettings,
+    config: &Config,
+) -> Result<Prepared, String> {
+    let source = store.source(id).map_err(|e| e.to_string())?.ok_or("the job's submission was not kept")?;
+    let upload = Upload::from_source(source)?;
+    prepare(upload, settings, config).map(|(p, _)| p).map_err(|e| e.to_string())
 }
