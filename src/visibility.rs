@@ -97,17 +97,23 @@ pub fn buried_elements(mesh: &Mesh, vis: &Visibility) -> Vec<bool> {
         .par_iter()
         .map(|e| {
             let (tx, ty) = e.normal.any_orthonormal_pair();
-            let backs = dirs
-                .iter()
-                .filter(|d| {
-                    let dir = tx * d.x + ty * d.y + e.normal * d.z;
-                    vis.first_hit(e.centroid, e.normal, dir).is_some_and(|(f, _)| {
-                        let face = &mesh.faces[f];
-                        face.back == crate::mesh::NO_ELEMENT && face.normal.dot(dir) > 0.0
-                    })
-                })
-                .count();
-            backs + 1 >= BURIAL_RAYS
+            // Buried means at most one ray escapes or sees a front: stop at the second (most
+            // elements are in the open and stop after two rays).
+            let mut open = 0;
+            for d in &dirs {
+                let dir = tx * d.x + ty * d.y + e.normal * d.z;
+                let back = vis.first_hit(e.centroid, e.normal, dir).is_some_and(|(f, _)| {
+                    let face = &mesh.faces[f];
+                    face.back == crate::mesh::NO_ELEMENT && face.normal.dot(dir) > 0.0
+                });
+                if !back {
+                    open += 1;
+                    if open > 1 {
+                        return false;
+                    }
+                }
+            }
+            true
         })
         .collect()
 }

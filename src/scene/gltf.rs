@@ -433,7 +433,13 @@ impl<'a> Importer<'a> {
                     )));
                 }
                 let reflectance = raw.clamp(0.0, MAX_REFLECTANCE);
-                if raw.max_channel() > MAX_REFLECTANCE || raw.min_channel() < 0.0 {
+                // A white factor times a texture is how most textured materials are written; the cap
+                // is invisible there, so only untextured (uniform) or out-of-range factors warn.
+                let textured = pbr.base_color_texture().is_some();
+                if raw.max_channel() > 1.0
+                    || raw.min_channel() < 0.0
+                    || (!textured && raw.max_channel() > MAX_REFLECTANCE)
+                {
                     self.material_warnings.push(format!(
                         "material {named}: baseColorFactor {:?} clamped to [0, {MAX_REFLECTANCE}] (a reflectance of 1 absorbs nothing and never converges in a closed room)",
                         raw.to_f32()

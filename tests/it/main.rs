@@ -8,5 +8,7 @@ mod features;
 mod hard;
 mod import;
 mod reference;
+mod scenes;
 mod server;
 mod server_container;
+mod server_faults;

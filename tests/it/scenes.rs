@@ -1,0 +1,79 @@
+//! Every real scene beside the project loads, solves and renders — or is refused with a reason.
+
+use crate::common::shared_scenes;
+use hemirad::pipeline::{self, Caps, JobSettings};
+use hemirad::scene::{load_file, ImportLimits};
+use hemirad::solver::{CancelToken, Quiet, Solver};
+
+#[test]
+fn every_shared_scene_solves_and_renders() {
+    let Some(root) = shared_scenes() else {
+        eprintln!("skipped: ../shared/scenes is not present");
+        return;
+    };
+    let mut files = Vec::new();
+    let mut stack = vec![root];
+    while let Some(d) = stack.pop() {
+        for e in std::fs::read_dir(&d).unwrap() {
+            let p = e.unwrap().path();
+            if p.is_dir() {
+                stack.push(p);
+            } else if matches!(p.extension().and_then(|x| x.to_str()), Some("gltf" | "glb")) {
+                files.push(p);
+            }
+        }
+    }
+    files.sort();
+    // Small settings: this checks every file end to end, not image quality.
+    let settings = JobSettings {
+        elements: 1500,
+        hemicube: 16,
+        width: Some(40),
+        height: Some(30),
+        supersample: 1,
+        time_limit: Some(2.0),
+        ..JobSettings::default()
+    };
+    let mut solved = 0;
+    for f in &files {
+        let scene = match load_file(f, &ImportLimits::default()) {
+            Ok(s) => s,
+            Err(e) => {
+                // The collection's one incomplete scene: its buffer is not in the snapshot.
+                assert!(
+                    f.to_string_lossy().contains("Sponza") && e.to_string().contains("Sponza.bin"),
+                    "{}: {e}",
+                    f.display()
+                );
+                continue;
+            }
+        };
+        let big = scene.stats.triangles > 200_000;
+        let p = pipeline::prepare(scene, &settings, &Caps::default(), 0.0)
+            .unwrap_or_else(|e| panic!("{}: {e}", f.display()));
+        let mut solver = Solver::new(&p.mesh, settings.solver());
+        let stop = solver.run(&CancelToken::new(), &mut Quiet);
+        let b = solver.display_radiosity();
+        assert!(b.iter().all(|v| v.is_finite() && v.min_channel() >= 0.0), "{}", f.display());
+        let e = solver.energy();
+        if e.emitted.sum() > 0.0 {
+            assert!(
+                ((e.absorbed + e.escaped + e.unshot).sum() / e.emitted.sum() - 1.0).abs() < 1e-6,
+                "{}",
+                f.display()
+            );
+        }
+        let img = p.render(&b, None);
+        assert!(img.pixels.iter().flatten().all(|c| c.is_finite()), "{}", f.display());
+        println!(
+            "{}: {} elements, {} shots, {}{}",
+            f.display(),
+            p.mesh.elements.len(),
+            solver.progress().shots,
+            stop.as_str(),
+            if big { " (big)" } else { "" }
+        );
+        solved += 1;
+    }
+    assert!(solved >= 35, "only {solved} scenes solved");
+}
