@@ -11,4 +11,3 @@ mod reference;
 mod scenes;
 mod server;
 mod server_container;
-mod server_faults;
