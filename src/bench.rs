@@ -110,8 +110,8 @@ fn sphere() -> Scene {
     s
 }
 
-/// Unit icosphere, triangles facing the centre.
-fn icosphere(levels: u32) -> (Vec<Vec3>, Vec<[u32; 3]>) {
+/// Unit icosphere with `levels` subdivisions (20 × 4^levels triangles), triangles facing the centre.
+pub fn icosphere(levels: u32) -> (Vec<Vec3>, Vec<[u32; 3]>) {
     let t = (1.0 + 5f32.sqrt()) / 2.0;
     let mut p: Vec<Vec3> = [
         (-1.0, t, 0.0),

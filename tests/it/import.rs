@@ -124,20 +124,10 @@ fn a_missing_buffer_file_is_named() {
 
 #[test]
 fn every_shared_scene_loads_or_is_refused_clearly() {
-    let Some(root) = shared_scenes() else { return };
-    let mut files = Vec::new();
-    let mut stack = vec![root];
-    while let Some(d) = stack.pop() {
-        for e in std::fs::read_dir(&d).unwrap() {
-            let p = e.unwrap().path();
-            if p.is_dir() {
-                stack.push(p);
-            } else if matches!(p.extension().and_then(|x| x.to_str()), Some("gltf" | "glb")) {
-                files.push(p);
-            }
-        }
+    if shared_scenes().is_none() {
+        return;
     }
-    files.sort();
+    let files = shared_scene_files();
     assert!(files.len() > 30);
     for f in files {
         match load_file(&f, &ImportLimits::default()) {

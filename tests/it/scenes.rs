@@ -1,29 +1,17 @@
 //! Every real scene beside the project loads, solves and renders — or is refused with a reason.
 
-use crate::common::shared_scenes;
+use crate::common::{shared_scene_files, shared_scenes};
 use hemirad::pipeline::{self, Caps, JobSettings};
 use hemirad::scene::{load_file, ImportLimits};
 use hemirad::solver::{CancelToken, Quiet, Solver};
 
 #[test]
 fn every_shared_scene_solves_and_renders() {
-    let Some(root) = shared_scenes() else {
+    if shared_scenes().is_none() {
         eprintln!("skipped: ../shared/scenes is not present");
         return;
-    };
-    let mut files = Vec::new();
-    let mut stack = vec![root];
-    while let Some(d) = stack.pop() {
-        for e in std::fs::read_dir(&d).unwrap() {
-            let p = e.unwrap().path();
-            if p.is_dir() {
-                stack.push(p);
-            } else if matches!(p.extension().and_then(|x| x.to_str()), Some("gltf" | "glb")) {
-                files.push(p);
-            }
-        }
     }
-    files.sort();
+    let files = shared_scene_files();
     // Small settings: this checks every file end to end, not image quality.
     let settings = JobSettings {
         elements: 1500,
