@@ -141,6 +141,52 @@ fn light_solid_angle(light: &crate::scene::PointLight) -> f64 {
     }
 }
 
+/// A uniform grid over element centroids, to find the elements near a point without a scan.
+struct NearGrid {
+    cell: f64,
+    cells: std::collections::HashMap<(i64, i64, i64), Vec<u32>>,
+}
+
+impl NearGrid {
+    fn new(mesh: &Mesh) -> Self {
+        // About a patch across, so a near-field query touches a few dozen cells.
+        let patch = mesh.patches.iter().map(|p| p.area.sqrt()).fold(0.0, f64::max);
+        let cell = (NEAR_FIELD * patch).max(mesh.extent * 1e-6).max(1e-12);
+        let mut cells: std::collections::HashMap<(i64, i64, i64), Vec<u32>> = std::collections::HashMap::new();
+        for (j, e) in mesh.elements.iter().enumerate() {
+            cells.entry(Self::key(e.centroid, cell)).or_default().push(j as u32);
+        }
+        NearGrid { cell, cells }
+    }
+
+    fn key(p: DVec3, cell: f64) -> (i64, i64, i64) {
+        ((p.x / cell).floor() as i64, (p.y / cell).floor() as i64, (p.z / cell).floor() as i64)
+    }
+
+    /// Elements whose centroids may lie within `radius` of `p` (whole cells; in element order).
+    fn query(&self, p: DVec3, radius: f64) -> Vec<u32> {
+        let (lo, hi) = (Self::key(p - DVec3::splat(radius), self.cell), Self::key(p + DVec3::splat(radius), self.cell));
+        let mut out = Vec::new();
+        // A huge radius (one very large element) degenerates to every cell.
+        let span = (hi.0 - lo.0 + 1).saturating_mul(hi.1 - lo.1 + 1).saturating_mul(hi.2 - lo.2 + 1);
+        if span > self.cells.len() as i64 {
+            out = self.cells.values().flatten().copied().collect();
+        } else {
+            for x in lo.0..=hi.0 {
+                for y in lo.1..=hi.1 {
+                    for z in lo.2..=hi.2 {
+                        if let Some(v) = self.cells.get(&(x, y, z)) {
+                            out.extend_from_slice(v);
+                        }
+                    }
+                }
+            }
+        }
+        out.sort_unstable();
+        out
+    }
+}
+
 /// Elements whose normals are within about 1° of their patch's count as coplanar with it.
 const COPLANAR_COS: f64 = 0.99985;
 
@@ -257,6 +303,10 @@ pub struct Solver<'m> {
     row: Vec<(u32, f64)>,
     near: Vec<f64>,
     near_list: Vec<u32>,
+    /// Elements near each patch's centre (a superset of its near field), found once per patch.
+    near_cache: Vec<Option<Vec<u32>>>,
+    near_grid: Option<NearGrid>,
+    max_element_size: f64,
     /// Per-shot scratch: the shooting patch's lit elements (centroid, normal, corners, radiosity).
     sources: Vec<(DVec3, DVec3, [DVec3; 3], f64)>,
     energy: Energy,
@@ -306,6 +356,7 @@ impl<'m> Solver<'m> {
             Rgb::ZERO
         };
         let needs_rays = settings.form_factors != FormFactors::Hemicube || !mesh.lights.is_empty();
+        let settings_hybrid = settings.form_factors == FormFactors::Hybrid;
         let omega = settings
             .overshoot
             .unwrap_or_else(|| {
@@ -329,6 +380,9 @@ impl<'m> Solver<'m> {
             row: Vec::new(),
             near: vec![-1.0; n],
             near_list: Vec::new(),
+            near_cache: vec![None; if settings_hybrid { mesh.patches.len() } else { 0 }],
+            near_grid: settings_hybrid.then(|| NearGrid::new(mesh)),
+            max_element_size: mesh.elements.iter().map(|e| e.area.sqrt()).fold(0.0, f64::max),
             sources: Vec::new(),
             energy: Energy { emitted, unshot: emitted, ..Energy::default() },
             landed_scalar: 0.0,
@@ -715,7 +769,26 @@ impl<'m> Solver<'m> {
             return cov;
         }
         self.near_list.clear();
-        for (j, e) in mesh.elements.iter().enumerate() {
+        // Candidates: every element when raycasting, else those the grid finds near the patch.
+        let candidates: Vec<u32> = if all {
+            Vec::new()
+        } else {
+            let cached = self.near_cache[i].take();
+            cached.unwrap_or_else(|| {
+                let radius = NEAR_FIELD * size_p.max(self.max_element_size);
+                self.near_grid.as_ref().map_or_else(Vec::new, |g| g.query(patch.centroid, radius))
+            })
+        };
+        let all_elements: Vec<u32>;
+        let list: &[u32] = if all {
+            all_elements = (0..mesh.elements.len() as u32).collect();
+            &all_elements
+        } else {
+            &candidates
+        };
+        for &j in list {
+            let j = j as usize;
+            let e = &mesh.elements[j];
             if e.patch as usize == i || mesh.buried.get(j).copied().unwrap_or(false) {
                 continue;
             }
@@ -762,6 +835,9 @@ impl<'m> Solver<'m> {
             }
             self.near[j] = f * e.area / total;
             self.near_list.push(j as u32);
+        }
+        if !all {
+            self.near_cache[i] = Some(candidates);
         }
         // Hemicube entries of near receivers give way to the exact ones.
         let near = &self.near;
