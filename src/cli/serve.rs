@@ -56,6 +56,13 @@ pub struct ServeArgs {
     /// Deepest node nesting in an uploaded scene (422 beyond it).
     #[arg(long, env = "HEMIRAD_MAX_DEPTH", default_value_t = config::DEFAULT_MAX_DEPTH)]
     max_depth: usize,
+    /// Most JSON objects in an uploaded glTF, counted before parsing (422 beyond it).
+    #[arg(long, env = "HEMIRAD_MAX_GLTF_OBJECTS", default_value_t = config::DEFAULT_MAX_GLTF_OBJECTS)]
+    max_gltf_objects: usize,
+    /// Most pixels in one texture, checked from its header before decoding (larger ones are
+    /// dropped with a warning; the material's factor applies).
+    #[arg(long, env = "HEMIRAD_MAX_TEXTURE_PIXELS", default_value_t = config::DEFAULT_MAX_TEXTURE_PIXELS)]
+    max_texture_pixels: u64,
     /// Most camera instances in an uploaded scene (422 beyond it).
     #[arg(long, env = "HEMIRAD_MAX_CAMERAS", default_value_t = config::DEFAULT_MAX_CAMERAS)]
     max_cameras: usize,
@@ -108,6 +115,7 @@ impl ServeArgs {
             shutdown_timeout: self.shutdown_timeout,
             image_cache_bytes: self.image_cache,
             data_dir: self.data_dir.clone(),
+            max_gltf_objects: self.max_gltf_objects,
             ..d
         };
         c.import.max_file_bytes = self.max_body as u64;
@@ -115,6 +123,7 @@ impl ServeArgs {
         c.import.max_nodes = self.max_nodes;
         c.import.max_depth = self.max_depth;
         c.import.max_cameras = self.max_cameras;
+        c.import.max_texture_pixels = self.max_texture_pixels;
         c.caps.max_width = self.max_image;
         c.caps.max_height = self.max_image;
         c.caps.max_elements = self.max_elements;

@@ -30,8 +30,14 @@ pub const DEFAULT_MAX_TRIANGLES: u64 = 2_000_000;
 pub const DEFAULT_MAX_NODES: usize = 100_000;
 /// Deepest node nesting accepted; real scenes nest a few dozen levels at most.
 pub const DEFAULT_MAX_DEPTH: usize = 256;
+/// Pixels of one texture (checked from its header before decoding): 16 Mpx, 64 MiB as RGBA8.
+pub const DEFAULT_MAX_TEXTURE_PIXELS: u64 = 16 << 20;
 /// Camera instances in an uploaded scene; a job renders one of them.
 pub const DEFAULT_MAX_CAMERAS: usize = 1024;
+/// Objects in an uploaded glTF's JSON. The glTF reader holds each as a struct (measured: about
+/// 320 bytes per empty node), so this bounds its memory at about 32 MB per import whatever the
+/// body size; Sponza, a large scene, has 1235.
+pub const DEFAULT_MAX_GLTF_OBJECTS: usize = 100_000;
 /// Element budget a job may ask for. Memory is O(elements) (one form-factor row at a time):
 /// `hemirad render --elements 200000 --hemicube 32 --max-shots 5` peaks at 88 MB resident, about
 /// 0.4 KiB per element, and a stored job adds two snapshot arrays of 24 bytes per element.
@@ -74,6 +80,8 @@ pub struct Config {
     pub max_body_bytes: usize,
     /// Caps on uploaded scenes (file bytes follow `max_body_bytes`).
     pub import: ImportLimits,
+    /// Most objects in an uploaded glTF's JSON, counted before it is parsed.
+    pub max_gltf_objects: usize,
     /// Caps on job settings and image sizes.
     pub caps: Caps,
     /// Wall-clock budget of one solve.
@@ -102,6 +110,18 @@ pub struct Faults {
     pub panic_next_solve: Arc<AtomicBool>,
 }
 
+/// The importer's caps as the server sets them; caps the server does not set keep the importer's
+/// defaults.
+fn server_import_limits(max_body_bytes: usize) -> ImportLimits {
+    let mut l = ImportLimits { max_file_bytes: max_body_bytes as u64, ..ImportLimits::default() };
+    l.max_triangles = DEFAULT_MAX_TRIANGLES;
+    l.max_nodes = DEFAULT_MAX_NODES;
+    l.max_depth = DEFAULT_MAX_DEPTH;
+    l.max_cameras = DEFAULT_MAX_CAMERAS;
+    l.max_texture_pixels = DEFAULT_MAX_TEXTURE_PIXELS;
+    l
+}
+
 /// The machine's core count (1 when it cannot be told).
 pub fn cores() -> usize {
     std::thread::available_parallelism().map(usize::from).unwrap_or(1)
@@ -119,14 +139,8 @@ impl Default for Config {
             max_jobs: DEFAULT_MAX_JOBS,
             retention: Duration::from_secs(DEFAULT_RETENTION_SECS),
             max_body_bytes,
-            import: ImportLimits {
-                max_file_bytes: max_body_bytes as u64,
-                max_triangles: DEFAULT_MAX_TRIANGLES,
-                max_nodes: DEFAULT_MAX_NODES,
-                max_depth: DEFAULT_MAX_DEPTH,
-                max_cameras: DEFAULT_MAX_CAMERAS,
-                ..ImportLimits::default()
-            },
+            import: server_import_limits(max_body_bytes),
+            max_gltf_objects: DEFAULT_MAX_GLTF_OBJECTS,
             caps: Caps {
                 max_width: DEFAULT_MAX_IMAGE_SIDE,
                 max_height: DEFAULT_MAX_IMAGE_SIDE,

@@ -26,11 +26,14 @@ use super::upload;
 use crate::pipeline::Prepared;
 use crate::solver::{CancelToken, StopReason};
 use std::collections::HashMap;
+use std::future::Future;
 use std::panic::AssertUnwindSafe;
+use std::pin::Pin;
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
+use std::task::{Context, Poll, Waker};
 use std::time::{Duration, Instant, SystemTime};
-use tokio::sync::{oneshot, watch, Semaphore};
+use tokio::sync::{oneshot, watch, AcquireError, OwnedSemaphorePermit, Semaphore};
 use tokio_util::sync::CancellationToken;
 use tokio_util::task::TaskTracker;
 use tracing::Instrument;
@@ -66,6 +69,23 @@ pub struct Manager {
     shutdown: CancellationToken,
     draining: AtomicBool,
     tracker: TaskTracker,
+}
+
+type Acquire = Pin<Box<dyn Future<Output = Result<OwnedSemaphorePermit, AcquireError>> + Send>>;
+
+/// A job's place in the queue for a worker permit: the permit itself, or a waiter already queued.
+enum Slot {
+    Ready(Result<OwnedSemaphorePermit, AcquireError>),
+    Waiting(Acquire),
+}
+
+impl Slot {
+    async fn wait(self) -> Result<OwnedSemaphorePermit, AcquireError> {
+        match self {
+            Slot::Ready(p) => p,
+            Slot::Waiting(acquire) => acquire.await,
+        }
+    }
 }
 
 /// How a job's solve ended, before it is recorded.
@@ -209,14 +229,23 @@ impl Manager {
     }
 
     /// Follows a stored job with a driver task; `model: None` rebuilds it when the job starts.
+    /// Jobs get their worker in the order of these calls.
     fn start_driver(self: &Arc<Self>, record: Arc<JobRecord>, model: Option<Arc<Prepared>>) {
         let id = record.id;
         let (status_tx, status_rx) = watch::channel(record);
         let token = self.shutdown.child_token();
         self.live().insert(id, Live { cancel: token.clone(), status: status_rx });
+        // Take a place in the semaphore's FIFO now, not when the task first runs (tasks spawned
+        // together start in any order): the first poll of `acquire_owned` enqueues the waiter, and
+        // the task's own polls then wait for it (a boxed future may move after being polled).
+        let mut acquire: Acquire = Box::pin(self.slots.clone().acquire_owned());
+        let permit = match acquire.as_mut().poll(&mut Context::from_waker(Waker::noop())) {
+            Poll::Ready(p) => Slot::Ready(p),
+            Poll::Pending => Slot::Waiting(acquire),
+        };
         let span = tracing::info_span!("job", id = %id);
         let this = self.clone();
-        self.tracker.spawn(async move { this.drive(id, model, token, status_tx).await }.instrument(span));
+        self.tracker.spawn(async move { this.drive(id, model, permit, token, status_tx).await }.instrument(span));
     }
 
     /// Asks a queued or running job to stop. Returns the job as stored and whether it was still
@@ -360,13 +389,14 @@ impl Manager {
         self: Arc<Self>,
         id: JobId,
         model: Option<Arc<Prepared>>,
+        permit: Slot,
         token: CancellationToken,
         status: watch::Sender<Arc<JobRecord>>,
     ) {
         let permit = tokio::select! {
             biased;
             _ = token.cancelled() => None,
-            p = self.slots.clone().acquire_owned() => p.ok(),
+            p = permit.wait() => p.ok(),
         };
         let outcome = match permit {
             None => Outcome::Cancelled,

@@ -118,8 +118,12 @@ pub async fn read(req: Request, query: &str, limit: usize) -> Result<Upload, Api
     let kind = essence(req.headers());
     let declared =
         req.headers().get(header::CONTENT_LENGTH).and_then(|v| v.to_str().ok()).and_then(|v| v.parse::<u64>().ok());
-    if declared.is_some_and(|n| n > limit as u64) {
-        drain(req.into_body().into_data_stream()).await;
+    if let Some(n) = declared.filter(|&n| n > limit as u64) {
+        // Reading on helps only a client that would finish sending within the drain budget; one
+        // that declares far more gets its answer at once.
+        if n <= (limit + DRAIN_BYTES) as u64 {
+            drain(req.into_body().into_data_stream()).await;
+        }
         return Err(ApiError::BodyTooLarge { limit });
     }
     let mut hash = Sha256::new();
@@ -245,11 +249,56 @@ async fn read_multipart(
     Ok((file, bytes, Files::Parts(files), kept, settings))
 }
 
+/// The JSON of a glTF file: all of a `.gltf`, the JSON chunk of a `.glb` (as far as it is there).
+fn gltf_json(bytes: &[u8]) -> &[u8] {
+    if bytes.len() >= 20 && bytes.starts_with(b"glTF") && bytes.get(16..20) == Some(b"JSON") {
+        let mut len = [0u8; 4];
+        len.copy_from_slice(&bytes[12..16]);
+        let end = 20usize.saturating_add(u32::from_le_bytes(len) as usize).min(bytes.len());
+        return &bytes[20..end];
+    }
+    bytes
+}
+
+/// Counts the objects (`{`) in JSON text, outside strings: one pass, no allocation. Every object
+/// the glTF reader builds costs a few hundred bytes, so this bounds its memory before it starts.
+pub fn count_json_objects(json: &[u8]) -> u64 {
+    let (mut n, mut in_string, mut escaped) = (0u64, false, false);
+    for &b in json {
+        if in_string {
+            match b {
+                _ if escaped => escaped = false,
+                b'\\' => escaped = true,
+                b'"' => in_string = false,
+                _ => {}
+            }
+        } else {
+            match b {
+                b'"' => in_string = true,
+                b'{' => n += 1,
+                _ => {}
+            }
+        }
+    }
+    n
+}
+
 /// Imports and meshes an upload (CPU work: call from a blocking thread). The upload's bytes are
 /// dropped when this returns; only the mesh stays.
 pub fn prepare(upload: Upload, settings: &JobSettings, config: &Config) -> Result<(Prepared, SceneSummary), ApiError> {
     let Upload { file, scene: bytes, files, parts, .. } = upload;
     drop(parts);
+    // The glTF reader holds every JSON object as a struct of a few hundred bytes: 1 MB of `{},`
+    // would become 100 MB. Count them first.
+    let objects = count_json_objects(gltf_json(&bytes));
+    if objects > config.max_gltf_objects as u64 {
+        return Err(ApiError::Scene(crate::scene::SceneError::TooLarge {
+            file,
+            what: "the number of JSON objects in the glTF".into(),
+            actual: objects,
+            limit: config.max_gltf_objects as u64,
+        }));
+    }
     let t = Instant::now();
     let scene = scene::load_slice(&bytes, files.resolver(), &file, &config.import).map_err(ApiError::Scene)?;
     let import_seconds = t.elapsed().as_secs_f64();
@@ -271,4 +320,21 @@ pub fn rebuild(
     let source = store.source(id).map_err(|e| e.to_string())?.ok_or("the job's submission was not kept")?;
     let upload = Upload::from_source(source)?;
     prepare(upload, settings, config).map(|(p, _)| p).map_err(|e| e.to_string())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn json_objects_are_counted_outside_strings() {
+        assert_eq!(count_json_objects(br#"{"a": [{}, {"b": "{{\"}"}], "c": "\\"}"#), 3);
+        assert_eq!(count_json_objects(b"[{},{},{}"), 3, "truncated text still counts");
+        let mut g = b"glTF\x02\0\0\0\0\0\0\0".to_vec();
+        g.extend_from_slice(&6u32.to_le_bytes());
+        g.extend_from_slice(b"JSON{{}}  ");
+        g.extend_from_slice(b"BIN\0{{{{");
+        assert_eq!(count_json_objects(gltf_json(&g)), 2, "only the JSON chunk of a GLB");
+        assert_eq!(gltf_json(&g[..22]), b"{{", "a chunk cut short");
+    }
 }

@@ -10,4 +10,8 @@ mod import;
 mod reference;
 mod scenes;
 mod server;
+mod server_caps;
 mod server_container;
+mod server_durable;
+mod server_faults;
+mod server_process;

@@ -11,11 +11,11 @@ use std::net::SocketAddr;
 use std::time::{Duration, Instant};
 
 /// Settings of the quick jobs: small enough that a solve takes a fraction of a second.
-const SMALL: &str = "elements=2000&hemicube=32&width=64&height=48";
+pub const SMALL: &str = "elements=2000&hemicube=32&width=64&height=48";
 /// A job that would run for minutes: it is only ever cancelled or cut short.
-const LONG: &str = "elements=16000&hemicube=128&threshold=0.000001&width=32&height=24";
+pub const LONG: &str = "elements=16000&hemicube=128&threshold=0.000001&width=32&height=24";
 /// How long a test waits for a state before failing (never a performance bound).
-const PATIENCE: Duration = Duration::from_secs(60);
+pub const PATIENCE: Duration = Duration::from_secs(60);
 
 // ---------------------------------------------------------------------------------------------
 // A server under test and an HTTP client.
@@ -56,8 +56,9 @@ impl TestServer {
         TestServer { addr, state, runtime: Some(runtime), stop: Some(stop), done: Some(done) }
     }
 
-    pub fn url(&self, path: &str) -> String {
-        format!("http://{}{}", self.addr, path)
+    /// Tasks alive in the server's runtime (its accept loop, connections, job drivers, …).
+    pub fn alive_tasks(&self) -> usize {
+        self.runtime.as_ref().map_or(0, |rt| rt.metrics().num_alive_tasks())
     }
 
     /// Signals shutdown and waits for `run` to return; returns how long that took.
@@ -82,6 +83,21 @@ impl Drop for TestServer {
         if let Some(rt) = self.runtime.take() {
             rt.shutdown_timeout(Duration::from_secs(5));
         }
+    }
+}
+
+/// A running service, in this process or another.
+pub trait Service {
+    fn addr(&self) -> SocketAddr;
+
+    fn url(&self, path: &str) -> String {
+        format!("http://{}{}", self.addr(), path)
+    }
+}
+
+impl Service for TestServer {
+    fn addr(&self) -> SocketAddr {
+        self.addr
     }
 }
 
@@ -118,7 +134,7 @@ impl Answer {
     }
 }
 
-fn answer(r: Result<axum::http::Response<ureq::Body>, ureq::Error>) -> Answer {
+pub fn answer(r: Result<axum::http::Response<ureq::Body>, ureq::Error>) -> Answer {
     let mut r = r.expect("request failed");
     let status = r.status().as_u16();
     let headers = r.headers().clone();
@@ -224,7 +240,7 @@ pub fn multipart_type() -> String {
 // Job helpers.
 
 /// Submits and asserts 202; returns the job JSON.
-pub fn submit(s: &TestServer, query: &str, content_type: &str, body: &[u8]) -> Value {
+pub fn submit(s: &impl Service, query: &str, content_type: &str, body: &[u8]) -> Value {
     let a = post(&s.url(&format!("/v1/jobs?{query}")), content_type, body);
     assert_eq!(a.status, 202, "{}", String::from_utf8_lossy(&a.body));
     let job = a.json();
@@ -233,18 +249,18 @@ pub fn submit(s: &TestServer, query: &str, content_type: &str, body: &[u8]) -> V
     job
 }
 
-pub fn submit_cornell(s: &TestServer, query: &str) -> String {
+pub fn submit_cornell(s: &impl Service, query: &str) -> String {
     submit(s, query, "model/gltf+json", hemirad::DEFAULT_SCENE)["id"].as_str().unwrap().to_owned()
 }
 
-pub fn job(s: &TestServer, id: &str) -> Value {
+pub fn job(s: &impl Service, id: &str) -> Value {
     let a = get(&s.url(&format!("/v1/jobs/{id}")));
     assert_eq!(a.status, 200, "{}", String::from_utf8_lossy(&a.body));
     a.json()
 }
 
 /// Polls the job until `done` holds for it; fails after [`PATIENCE`].
-pub fn wait_for(s: &TestServer, id: &str, what: &str, done: impl Fn(&Value) -> bool) -> Value {
+pub fn wait_for(s: &impl Service, id: &str, what: &str, done: impl Fn(&Value) -> bool) -> Value {
     let t = Instant::now();
     loop {
         let j = job(s, id);
@@ -256,7 +272,7 @@ pub fn wait_for(s: &TestServer, id: &str, what: &str, done: impl Fn(&Value) -> b
     }
 }
 
-pub fn wait_state(s: &TestServer, id: &str, state: &str) -> Value {
+pub fn wait_state(s: &impl Service, id: &str, state: &str) -> Value {
     wait_for(s, id, state, |j| j["state"] == state)
 }
 
@@ -438,11 +454,11 @@ pub fn conforms(name: &str, v: &Value) {
     }
 }
 
-fn decode_png(bytes: &[u8]) -> image::RgbImage {
+pub fn decode_png(bytes: &[u8]) -> image::RgbImage {
     image::load_from_memory_with_format(bytes, image::ImageFormat::Png).unwrap().to_rgb8()
 }
 
-fn exr_pixels(bytes: &[u8]) -> hemirad::render::LinearImage {
+pub fn exr_pixels(bytes: &[u8]) -> hemirad::render::LinearImage {
     hemirad::output::decode_exr(bytes).unwrap()
 }
 

@@ -1,0 +1,243 @@
+//! `--data-dir`: nothing accepted is lost when the server dies. The server runs as a child process
+//! and is killed for real (SIGKILL mid-solve), or stopped with SIGTERM, and started again on the
+//! same folder; damaged folders are made by hand.
+
+use super::server::*;
+use super::server_process::ChildServer;
+use hemirad::server::config::Config;
+use serde_json::Value;
+use std::path::Path;
+use std::time::{Duration, Instant};
+
+/// A job that solves for most of a second: long enough to be caught mid-solve, short enough to
+/// run to convergence again after the restart.
+const MEDIUM: &str = "elements=4000&hemicube=64&threshold=0.002&width=32&height=24";
+
+fn args(dir: &Path) -> Vec<String> {
+    ["--data-dir", dir.to_str().unwrap(), "--workers", "1", "--queue", "4", "--snapshot-interval", "20ms"]
+        .map(str::to_owned)
+        .to_vec()
+}
+
+fn start(dir: &Path) -> ChildServer {
+    let a = args(dir);
+    ChildServer::start(&a.iter().map(String::as_str).collect::<Vec<_>>())
+}
+
+/// Job folders under the data directory.
+fn job_dirs(dir: &Path) -> Vec<String> {
+    let mut v: Vec<String> = std::fs::read_dir(dir.join("jobs"))
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    v.sort();
+    v
+}
+
+/// Everything a client can fetch of a finished job.
+struct Fetched {
+    job: Value,
+    png: Answer,
+    exr: Answer,
+    report: Answer,
+}
+
+fn fetch(s: &impl Service, id: &str) -> Fetched {
+    let f = Fetched {
+        job: job(s, id),
+        png: get(&s.url(&format!("/v1/jobs/{id}/image.png"))),
+        exr: get(&s.url(&format!("/v1/jobs/{id}/image.exr"))),
+        report: get(&s.url(&format!("/v1/jobs/{id}/report.json"))),
+    };
+    for a in [&f.png, &f.exr, &f.report] {
+        assert_eq!(a.status, 200, "{}", String::from_utf8_lossy(&a.body));
+    }
+    f
+}
+
+fn submit_keyed(s: &impl Service, key: &str) -> Answer {
+    answer(
+        client()
+            .post(&s.url(&format!("/v1/jobs?{SMALL}")))
+            .header("Content-Type", "model/gltf+json")
+            .header("Idempotency-Key", key)
+            .send(hemirad::DEFAULT_SCENE),
+    )
+}
+
+#[test]
+fn a_killed_server_restarts_with_its_jobs_and_results() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path();
+    let mut s = start(dir);
+    let done = submit_cornell(&s, SMALL);
+    let keyed = submit_keyed(&s, "restart-key");
+    assert_eq!(keyed.status, 202);
+    let keyed = keyed.json()["id"].as_str().unwrap().to_owned();
+    wait_state(&s, &done, "converged");
+    wait_state(&s, &keyed, "converged");
+    let before = fetch(&s, &done);
+    let interrupted = submit_cornell(&s, MEDIUM);
+    let queued = submit_cornell(&s, SMALL);
+    wait_for(&s, &interrupted, "solving", |j| j["state"] == "running" && j["progress"]["shots"].as_u64() > Some(0));
+    assert_eq!(job(&s, &queued)["state"], "queued");
+    let t = Instant::now();
+    s.kill();
+    eprintln!("SIGKILL with job {interrupted} mid-solve and {queued} queued");
+    // Accepted jobs are on disk; only finished ones have results.
+    assert_eq!(job_dirs(dir).len(), 4);
+    for (id, finished) in [(&done, true), (&interrupted, false), (&queued, false)] {
+        let d = dir.join("jobs").join(id);
+        assert!(d.join("upload.bin").is_file() && d.join("job.json").is_file(), "{id}");
+        assert_eq!(d.join("image.png").is_file(), finished, "{id}");
+    }
+
+    let s = start(dir);
+    eprintln!("restarted and listening {:.0} ms after the kill", t.elapsed().as_secs_f64() * 1e3);
+    let listed: Vec<String> = get(&s.url("/v1/jobs")).json()["jobs"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|j| j["id"].as_str().unwrap().to_owned())
+        .collect();
+    for id in [&done, &keyed, &interrupted, &queued] {
+        assert!(listed.contains(id), "{id} is not listed after the restart: {listed:?}");
+    }
+    // The finished job is as it was, and its results are the same bytes with the same validators.
+    let after = fetch(&s, &done);
+    assert_eq!(after.job, before.job, "the job reads the same");
+    conforms("Job", &after.job);
+    for (a, b, what) in
+        [(&after.png, &before.png, "PNG"), (&after.exr, &before.exr, "EXR"), (&after.report, &before.report, "report")]
+    {
+        assert!(a.body == b.body, "the {what} changed across the restart");
+        assert_eq!(a.header("etag"), b.header("etag"), "{what}");
+    }
+    let tag = before.png.header("etag").unwrap();
+    assert_eq!(get_with(&s.url(&format!("/v1/jobs/{done}/image.png")), "If-None-Match", &tag).status, 304);
+    // Another view of it is rendered from the kept scene and snapshot, without solving.
+    let small = get(&s.url(&format!("/v1/jobs/{done}/image.png?width=32")));
+    assert_eq!(small.status, 200, "{}", String::from_utf8_lossy(&small.body));
+    assert_eq!(decode_png(&small.body).dimensions(), (32, 24));
+    // The idempotency key still names its job.
+    let replay = submit_keyed(&s, "restart-key");
+    assert_eq!((replay.status, replay.json()["id"].as_str()), (202, Some(keyed.as_str())));
+    assert_eq!(replay.header("idempotent-replayed").as_deref(), Some("true"));
+
+    // The interrupted and the queued job start over and converge, in their submission order.
+    let j = wait_for(&s, &interrupted, "finished", |j| j["finished_at"].is_string());
+    assert_eq!((j["state"].as_str(), j["stop_reason"].as_str()), (Some("converged"), Some("converged")), "{j}");
+    conforms("Job", &j);
+    let q = wait_state(&s, &queued, "converged");
+    assert!(q["started_at"].as_str() >= j["started_at"].as_str(), "FIFO after the restart");
+    assert!(s.log().contains("queued again after a restart"), "{}", s.log());
+    // Started over from its scene, the job gives the CLI's image exactly (solves are deterministic).
+    let out = tempfile::tempdir().unwrap();
+    let exr_path = out.path().join("m.exr");
+    let cli = std::process::Command::new(env!("CARGO_BIN_EXE_hemirad"))
+        .args(["render", "-q", "--elements", "4000", "--hemicube", "64", "--threshold", "0.002"])
+        .args(["--width", "32", "--height", "24", "-o"])
+        .arg(&exr_path)
+        .output()
+        .unwrap();
+    assert!(cli.status.success(), "{}", String::from_utf8_lossy(&cli.stderr));
+    let served = exr_pixels(&get(&s.url(&format!("/v1/jobs/{interrupted}/image.exr"))).body);
+    assert!(served.pixels == exr_pixels(&std::fs::read(&exr_path).unwrap()).pixels, "differs from the CLI");
+    let m = String::from_utf8(get(&s.url("/metrics")).body).unwrap();
+    assert!(m.contains("hemirad_jobs_requeued_total 2"), "{m}");
+}
+
+#[test]
+fn sigterm_leaves_running_jobs_to_the_next_start() {
+    let tmp = tempfile::tempdir().unwrap();
+    let mut s = start(tmp.path());
+    let id = submit_cornell(&s, LONG);
+    wait_state(&s, &id, "running");
+    let status = s.terminate();
+    assert!(status.success(), "{status}: {}", s.log());
+    // Shutdown cancelled the solve in memory only; on disk the job is still unfinished.
+    let s = start(tmp.path());
+    let j = job(&s, &id);
+    assert!(j["state"] == "queued" || j["state"] == "running", "{j}");
+    assert!(j["reason"].is_null(), "{j}");
+    assert_eq!(post_empty(&s.url(&format!("/v1/jobs/{id}/cancel"))).status, 202);
+    assert_eq!(wait_state(&s, &id, "cancelled")["reason"], "cancelled by request");
+}
+
+fn durable_config(dir: &Path) -> Config {
+    Config { data_dir: Some(dir.to_path_buf()), ..test_config() }
+}
+
+#[test]
+fn damaged_files_are_set_aside_and_never_block_startup() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path();
+    let (a, b, png) = {
+        let mut s = TestServer::start(durable_config(dir));
+        let (a, b) = (submit_cornell(&s, SMALL), submit_cornell(&s, SMALL));
+        wait_state(&s, &a, "converged");
+        wait_state(&s, &b, "converged");
+        let png = get(&s.url(&format!("/v1/jobs/{a}/image.png"))).body;
+        s.shut_down();
+        (a, b, png)
+    };
+    let jobs = dir.join("jobs");
+    // A record cut short, as by a crash mid-write on a file system without atomic rename.
+    let rec = jobs.join(&b).join("job.json");
+    let text = std::fs::read(&rec).unwrap();
+    std::fs::write(&rec, &text[..text.len() / 2]).unwrap();
+    // Temporary files of interrupted writes, a submission that never got its record, a stray file.
+    std::fs::write(jobs.join(&a).join(".job.json.999-1.tmp"), b"{\"half\":").unwrap();
+    std::fs::write(dir.join(".hemirad-data.json.999-2.tmp"), b"").unwrap();
+    let orphan = jobs.join("0190a0a0-0000-7000-8000-000000000001");
+    std::fs::create_dir(&orphan).unwrap();
+    std::fs::write(orphan.join("upload.bin"), b"HMRDUPL1").unwrap();
+    std::fs::write(jobs.join("notes.txt"), b"not a job").unwrap();
+    // A stored result damaged: the view is made again from the kept scene and snapshot.
+    let img = jobs.join(&a).join("image.png");
+    std::fs::write(&img, &std::fs::read(&img).unwrap()[..100]).unwrap();
+
+    let s = TestServer::start(durable_config(dir));
+    let listed = get(&s.url("/v1/jobs")).json();
+    let ids: Vec<&str> = listed["jobs"].as_array().unwrap().iter().map(|j| j["id"].as_str().unwrap()).collect();
+    assert_eq!(ids, [a.as_str()], "only the sound job is back");
+    assert!(get(&s.url(&format!("/v1/jobs/{a}/image.png"))).body == png, "rebuilt byte for byte");
+    let mut set_aside: Vec<String> = std::fs::read_dir(dir.join("quarantine"))
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    set_aside.sort();
+    let mut expected = vec![b.clone(), "0190a0a0-0000-7000-8000-000000000001".to_owned(), "notes.txt".to_owned()];
+    expected.sort();
+    assert_eq!(set_aside, expected);
+    assert!(!jobs.join(&a).join(".job.json.999-1.tmp").exists() && !dir.join(".hemirad-data.json.999-2.tmp").exists());
+    // New jobs go on as usual.
+    let c = submit_cornell(&s, SMALL);
+    wait_state(&s, &c, "converged");
+}
+
+#[test]
+fn eviction_and_expiry_delete_the_files_too() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path();
+    let config = Config { workers: 1, queue: 1, max_jobs: 2, retention: Duration::from_secs(2), ..durable_config(dir) };
+    let mut s = TestServer::start(config.clone());
+    let mut ids = Vec::new();
+    for _ in 0..3 {
+        let id = submit_cornell(&s, SMALL);
+        wait_state(&s, &id, "converged");
+        ids.push(id);
+    }
+    // The third job evicted the first, files and all.
+    let mut kept = ids[1..].to_vec();
+    kept.sort();
+    assert_eq!(job_dirs(dir), kept);
+    let finished = Instant::now();
+    s.shut_down();
+    drop(s);
+    // Restarted after their retention ran out, the jobs are gone at once.
+    std::thread::sleep(Duration::from_secs(2).saturating_sub(finished.elapsed()) + Duration::from_millis(100));
+    let s = TestServer::start(config);
+    assert_eq!(get(&s.url("/v1/jobs")).json()["jobs"].as_array().unwrap().len(), 0);
+    assert!(job_dirs(dir).is_empty());
+}
