@@ -240,8 +240,13 @@ pub struct FixedVertex {
 pub fn snap(v: f32) -> i64 {
     let r = v * SUBPIXEL + 0.5;
     let i = r as i64;
-    i - i64::from((i as f32) > r)
+    // Saturating: `as` already saturates far out (and maps NaN to 0), where `i − 1` would overflow.
+    i.saturating_sub(i64::from((i as f32) > r))
 }
+
+/// Largest snapped coordinate [`fill_fixed`] rasterises, in 1/256 pixel (2²¹ pixels): the edge
+/// functions multiply two coordinate differences, which must stay within i64.
+pub const MAX_FIXED: i64 = 1 << 29;
 
 impl ScreenVertex {
     #[inline(always)]
@@ -263,6 +268,11 @@ pub fn fill(t: &[ScreenVertex; 3], width: usize, rows: std::ops::Range<usize>, f
 pub fn fill_fixed(t: &[FixedVertex; 3], width: usize, rows: std::ops::Range<usize>, mut f: impl FnMut(Fragment)) {
     let px = [t[0].x, t[1].x, t[2].x];
     let py = [t[0].y, t[1].y, t[2].y];
+    // A clipped polygon lies within its viewport; vertices millions of pixels out come only from
+    // rounding in the clipper on extreme geometry, and their products would overflow.
+    if px.iter().chain(&py).any(|c| !(-MAX_FIXED..=MAX_FIXED).contains(c)) {
+        return;
+    }
     let mut area = (px[1] - px[0]) * (py[2] - py[0]) - (py[1] - py[0]) * (px[2] - px[0]);
     if area == 0 {
         return;

@@ -23,6 +23,10 @@ use std::f64::consts::PI;
 pub const DEFAULT_SUPERSAMPLE: usize = 4;
 /// Output rows per band.
 const BAND_ROWS: usize = 8;
+/// Radiance is clamped to this (W·m⁻²·sr⁻¹) before it becomes f32, so that interpolating and
+/// summing up to 256 samples stays finite: far beyond anything real (the sun's disc is about 2e7),
+/// but reachable by a huge emitter or a hemicube pixel's power landing on a minute element.
+const MAX_RADIANCE: f64 = 1e30;
 
 /// Image size and sampling.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -73,7 +77,7 @@ pub fn sample_offsets(s: usize) -> Vec<(f32, f32)> {
 pub fn render(mesh: &Mesh, radiosity: &[Rgb], camera: &Camera, settings: &RenderSettings) -> LinearImage {
     let (w, h, s) = (settings.width, settings.height, settings.supersample.max(1));
     let corner = mesh.group_means(radiosity);
-    let radiance: Vec<[f32; 3]> = corner.iter().map(|b| (*b / PI).to_f32()).collect();
+    let radiance: Vec<[f32; 3]> = corner.iter().map(|b| (*b / PI).map(|c| c.min(MAX_RADIANCE)).to_f32()).collect();
 
     let view = View::new(camera, w as f64 / h as f64);
     // Projected at pixel centres; each sample pass shifts the vertices by its offset.

@@ -449,7 +449,9 @@ impl<'m> Solver<'m> {
         }
         // Fraction of shot power that lands on elements; before any shot assume a closed scene.
         let f = if self.shot_scalar > 0.0 { (self.landed_scalar / self.shot_scalar).clamp(0.0, 1.0) } else { 1.0 };
-        let bounce = self.mean_reflectance.map(|r| 1.0 / (1.0 - f * r));
+        // A closed scene whose every surface reflects a channel fully has no finite bounce sum;
+        // capping it at a million interreflections keeps the display finite (and 0 × ∞ from NaN).
+        let bounce = self.mean_reflectance.map(|r| 1.0 / (1.0 - f * r).max(1e-6));
         self.energy.unshot * bounce * (f / self.total_area)
     }
 
@@ -648,6 +650,14 @@ impl<'m> Solver<'m> {
                 landed += w;
             }
         }
+        // Coincident or overlapping faces (a duplicated triangle soup) can each see the light over
+        // the same solid angle; the light still shines into only `total` steradians.
+        let total = light_solid_angle(&light);
+        if landed > total {
+            let scale = total / landed;
+            self.row.iter_mut().for_each(|(_, w)| *w *= scale);
+            landed = total;
+        }
         let intensity = light.intensity;
         let mut reflected = Rgb::ZERO;
         for &(j, w) in &self.row {
@@ -668,7 +678,6 @@ impl<'m> Solver<'m> {
         self.landed_scalar += landed_power.sum();
         self.shot_scalar += shot.sum();
         self.shots += 1;
-        let total = light_solid_angle(&light);
         Ok(Coverage { elements: landed / total, occluders: 0.0, escaped: 1.0 - landed / total })
     }
 

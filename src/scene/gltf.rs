@@ -28,6 +28,10 @@ pub struct ImportLimits {
     pub max_file_bytes: u64,
     /// Triangles in the scene as instanced by its nodes.
     pub max_triangles: u64,
+    /// Vertices read, summed over every instance of every primitive. A vertex array need not be
+    /// backed by bytes (a sparse accessor without a bufferView is all zeros, however long), and an
+    /// instanced mesh is read once per node, so this is checked from the declared counts.
+    pub max_vertices: u64,
     /// Node instances visited in the scene graph.
     pub max_nodes: usize,
     /// Deepest node nesting accepted.
@@ -36,6 +40,9 @@ pub struct ImportLimits {
     pub max_cameras: usize,
     /// Pixels of any one texture image (checked from its header, before decoding).
     pub max_texture_pixels: u64,
+    /// Pixels of all decoded textures together: a few kilobytes of PNG can declare millions of
+    /// pixels, so many small images could otherwise each decode up to `max_texture_pixels`.
+    pub max_total_texture_pixels: u64,
 }
 
 impl Default for ImportLimits {
@@ -43,10 +50,12 @@ impl Default for ImportLimits {
         ImportLimits {
             max_file_bytes: 2 << 30,
             max_triangles: 20_000_000,
+            max_vertices: 60_000_000,
             max_nodes: 1_000_000,
             max_depth: 256,
             max_cameras: 1024,
             max_texture_pixels: 64 << 20,
+            max_total_texture_pixels: 128 << 20,
         }
     }
 }
@@ -102,8 +111,13 @@ fn import(bytes: &[u8], resolver: &dyn Resolve, file: &str, limits: &ImportLimit
     if bytes.is_empty() {
         return Err(SceneError::Parse { file: file.into(), reason: "the file is empty".into() });
     }
-    let gltf = gltf::Gltf::from_slice(bytes).map_err(|e| parse_error(bytes, file, e))?;
+    if bytes.starts_with(b"glTF") {
+        check_glb_framing(bytes).map_err(|reason| SceneError::Parse { file: file.into(), reason })?;
+    }
+    let gltf = gltf::Gltf::from_slice_without_validation(bytes)
+        .map_err(|e| SceneError::Parse { file: file.into(), reason: e.to_string() })?;
     let doc = &gltf.document;
+    validate(doc, file)?;
     for ext in doc.extensions_required() {
         if !SUPPORTED_REQUIRED.contains(&ext) {
             return Err(SceneError::Unsupported {
@@ -129,6 +143,8 @@ fn import(bytes: &[u8], resolver: &dyn Resolve, file: &str, limits: &ImportLimit
         texture_map: HashMap::new(),
         material_warnings: Vec::new(),
         dropped_normals: 0,
+        vertices: 0,
+        texture_pixels: 0,
         ignored: Ignored::default(),
     };
 
@@ -187,25 +203,88 @@ fn import(bytes: &[u8], resolver: &dyn Resolve, file: &str, limits: &ImportLimit
     ctx.finish()
 }
 
-fn parse_error(bytes: &[u8], file: &str, e: gltf::Error) -> SceneError {
-    match e {
-        gltf::Error::Validation(errors) => {
-            // Name unsupported required extensions plainly; the crate only says "Unsupported".
-            if let Ok(raw) = gltf::Gltf::from_slice_without_validation(bytes) {
-                if let Some(ext) = raw.extensions_required().find(|x| !SUPPORTED_REQUIRED.contains(x)) {
-                    return SceneError::Unsupported {
-                        file: file.into(),
-                        reason: format!("the file requires extension {ext}, which hemirad does not support"),
-                    };
-                }
-            }
-            SceneError::Validation {
-                file: file.into(),
-                errors: errors.iter().map(|(path, err)| format!("{path}: {err}")).collect(),
+/// Checks a GLB's header and chunk lengths before the gltf crate splits it: 1.4.1 subtracts the
+/// 12-byte header from the declared length unchecked (an overflow panic where overflow checks are
+/// on), and its own errors do not say which length is wrong.
+fn check_glb_framing(bytes: &[u8]) -> Result<(), String> {
+    let word = |at: usize| bytes.get(at..at + 4).map(|w| u32::from_le_bytes([w[0], w[1], w[2], w[3]]));
+    let (Some(version), Some(total)) = (word(4), word(8)) else {
+        return Err(format!("the GLB header is cut short ({} of 12 bytes)", bytes.len()));
+    };
+    if version != 2 {
+        return Err(format!("GLB version {version}; only version 2 is glTF 2.0"));
+    }
+    if total < 12 {
+        return Err(format!(
+            "the GLB header declares a total length of {total} bytes, less than the header itself (12)"
+        ));
+    }
+    if total as usize > bytes.len() {
+        return Err(format!("the GLB header declares {total} bytes, but the file has {}", bytes.len()));
+    }
+    let mut at = 12;
+    for (k, want) in [b"JSON", b"BIN\0"].into_iter().enumerate() {
+        if k == 1 && at >= bytes.len() {
+            break; // the BIN chunk is optional
+        }
+        let name = if k == 0 { "JSON" } else { "BIN" };
+        let (Some(len), Some(ty)) = (word(at), bytes.get(at + 4..at + 8)) else {
+            return Err(format!("the GLB's {name} chunk header is cut short"));
+        };
+        if ty != want {
+            return Err(format!("the GLB's chunk {k} is of type {:?}, not {name}", String::from_utf8_lossy(ty)));
+        }
+        let left = bytes.len() - (at + 8);
+        if len as usize > left {
+            return Err(format!("the GLB's {name} chunk declares {len} bytes, but only {left} follow"));
+        }
+        at += 8 + len as usize;
+    }
+    Ok(())
+}
+
+/// The gltf crate's schema validation, after the checks it needs and lacks. In 1.4.1 its primitive
+/// hook looks up the POSITION accessor by an index it has not checked yet (a panic on
+/// `"POSITION": 7` with fewer accessors), so references the hooks follow are checked here first;
+/// and `Image::source` unwraps a `mimeType` (required with a bufferView) and a `uri` (required
+/// without one) that validation never asks for.
+fn validate(doc: &gltf::Document, file: &str) -> Result<(), SceneError> {
+    use gltf::json::validation::{Checked, Validate};
+    let root = doc.as_json();
+    let mut errors = Vec::new();
+    for (m, mesh) in root.meshes.iter().enumerate() {
+        for (p, prim) in mesh.primitives.iter().enumerate() {
+            let position = prim.attributes.get(&Checked::Valid(gltf::json::mesh::Semantic::Positions));
+            if let Some(index) = position.filter(|i| i.value() >= root.accessors.len()) {
+                errors.push(format!(
+                    "meshes[{m}].primitives[{p}].attributes[\"POSITION\"]: accessor {} does not exist ({} accessors)",
+                    index.value(),
+                    root.accessors.len()
+                ));
             }
         }
-        other => SceneError::Parse { file: file.into(), reason: other.to_string() },
     }
+    for (i, image) in root.images.iter().enumerate() {
+        match (&image.buffer_view, &image.uri, &image.mime_type) {
+            (Some(_), _, Some(_)) | (None, Some(_), _) => {}
+            (Some(_), _, None) => errors.push(format!("images[{i}].mimeType: Missing (required with a bufferView)")),
+            (None, None, _) => errors.push(format!("images[{i}]: has neither a uri nor a bufferView")),
+        }
+    }
+    if errors.is_empty() {
+        root.validate(root, gltf::json::Path::new, &mut |path, err| errors.push(format!("{}: {err}", path())));
+    }
+    if errors.is_empty() {
+        return Ok(());
+    }
+    // Name unsupported required extensions plainly; the crate only says "Unsupported".
+    if let Some(ext) = doc.extensions_required().find(|x| !SUPPORTED_REQUIRED.contains(x)) {
+        return Err(SceneError::Unsupported {
+            file: file.into(),
+            reason: format!("the file requires extension {ext}, which hemirad does not support"),
+        });
+    }
+    Err(SceneError::Validation { file: file.into(), errors })
 }
 
 fn local_matrix(node: &gltf::Node, file: &str, named: &Named) -> Result<DMat4, SceneError> {
@@ -254,6 +333,10 @@ struct Importer<'a> {
     texture_map: HashMap<usize, usize>,
     material_warnings: Vec<String>,
     dropped_normals: usize,
+    /// Vertices read so far (every instance counts), against `max_vertices`.
+    vertices: u64,
+    /// Pixels of the textures decoded so far, against `max_total_texture_pixels`.
+    texture_pixels: u64,
     ignored: Ignored,
 }
 
@@ -531,7 +614,18 @@ impl<'a> Importer<'a> {
                 Target::Relative(p) => self.resolver.fetch(&p, self.limits.max_file_bytes)?,
             },
         };
-        Texture::decode(&bytes, self.limits.max_texture_pixels)
+        let (w, h) = Texture::dimensions(&bytes)?;
+        let pixels = u64::from(w) * u64::from(h);
+        let total = self.texture_pixels.saturating_add(pixels);
+        if pixels <= self.limits.max_texture_pixels && total > self.limits.max_total_texture_pixels {
+            return Err(format!(
+                "the image is {w}×{h}, and with the textures before it that makes {total} pixels, more than the limit of {} for all textures together",
+                self.limits.max_total_texture_pixels
+            ));
+        }
+        let texture = Texture::decode(&bytes, self.limits.max_texture_pixels)?;
+        self.texture_pixels = total;
+        Ok(texture)
     }
 
     fn mesh(&mut self, node: &Named, mesh: &gltf::Mesh, world: &DMat4) -> Result<(), SceneError> {
@@ -567,6 +661,17 @@ impl<'a> Importer<'a> {
             self.load_accessor_buffers(&pos_acc)?;
             self.check_accessor(&pos_acc, Expect::Vec3F32).map_err(|r| acc_err(&pos_acc, r))?;
             let vertex_count = pos_acc.count();
+            // Before anything is read: a sparse or instanced vertex array costs no bytes of its own.
+            let vertices = self.vertices.saturating_add(vertex_count as u64);
+            if vertices > self.limits.max_vertices || vertex_count > u32::MAX as usize {
+                return Err(SceneError::TooLarge {
+                    file: self.file.into(),
+                    what: "the number of vertices (every instance counted)".into(),
+                    actual: vertices,
+                    limit: self.limits.max_vertices.min(u64::from(u32::MAX)),
+                });
+            }
+            self.vertices = vertices;
             let index_acc = prim.indices();
             if let Some(ia) = &index_acc {
                 self.load_accessor_buffers(ia)?;

@@ -82,12 +82,17 @@ fn srgb_table() -> &'static [f32; 256] {
 }
 
 impl Texture {
-    /// Decodes PNG or JPEG bytes, refusing images larger than `max_pixels` before decoding them.
-    pub fn decode(bytes: &[u8], max_pixels: u64) -> Result<Texture, String> {
+    /// Width and height as the image's header declares them (nothing is decoded).
+    pub fn dimensions(bytes: &[u8]) -> Result<(u32, u32), String> {
         let reader = image::ImageReader::new(std::io::Cursor::new(bytes))
             .with_guessed_format()
             .map_err(|e| format!("cannot read the image: {e}"))?;
-        let (w, h) = reader.into_dimensions().map_err(|e| format!("cannot read the image header: {e}"))?;
+        reader.into_dimensions().map_err(|e| format!("cannot read the image header: {e}"))
+    }
+
+    /// Decodes PNG or JPEG bytes, refusing images larger than `max_pixels` before decoding them.
+    pub fn decode(bytes: &[u8], max_pixels: u64) -> Result<Texture, String> {
+        let (w, h) = Texture::dimensions(bytes)?;
         let pixels = u64::from(w) * u64::from(h);
         if pixels > max_pixels {
             return Err(format!("the image is {w}×{h} ({pixels} pixels), more than the limit of {max_pixels}"));

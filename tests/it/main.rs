@@ -1,12 +1,16 @@
 //! Integration tests: one binary, a module per subject.
 
 mod analytic;
+mod bombs;
 mod cli;
 mod closed;
 mod common;
 mod features;
+mod fuzz_regressions;
 mod hard;
 mod import;
+mod invariants;
+mod props;
 mod reference;
 mod scenes;
 mod server;
