@@ -18,4 +18,5 @@ mod server_caps;
 mod server_container;
 mod server_durable;
 mod server_faults;
+mod server_load;
 mod server_process;
