@@ -76,7 +76,7 @@ paths:
         - name: Idempotency-Key
           in: header
           description: The same key with the same request returns the original job; with a different request, 422.
-          schema: {type: string, minLength: 1, maxLength: 255}
+          schema: {type: string, minLength: 1, maxLength: 255, pattern: '^[!-~]+$'}
       requestBody:
         required: true
         content:
@@ -95,6 +95,9 @@ paths:
                   contentMediaType: application/octet-stream
                 settings:
                   $ref: '#/components/schemas/SettingsInput'
+              propertyNames:
+                description: Part names are header parameters (RFC 7578), so no control characters or quotes.
+                pattern: '^[^\u0000-\u001f\u007f"\\]+$'
               additionalProperties:
                 description: A file the scene refers to, named by its filename.
                 type: string
@@ -136,7 +139,7 @@ paths:
         - name: limit
           in: query
           description: At most this many (default 100, at most 1000).
-          schema: {type: integer, minimum: 0}
+          schema: {type: integer, minimum: 0, maximum: 1000}
       responses:
         '200':
           description: The jobs
@@ -274,7 +277,20 @@ paths:
           description: The event stream
           content:
             text/event-stream:
-              schema: {type: string}
+              schema:
+                description: One event of the stream.
+                type: object
+                required: [event, data]
+                properties:
+                  event: {type: string, enum: [state, progress]}
+                  data:
+                    type: string
+                    contentMediaType: application/json
+                    description: A Job (`state`) or a Progress with its `state` (`progress`).
+                  id:
+                    type: string
+                    description: The job's revision.
+                  retry: {type: integer}
         '404': {$ref: '#/components/responses/Problem'}
   /healthz:
     get:
@@ -317,7 +333,9 @@ paths:
           description: The OpenAPI document
           content:
             application/yaml:
-              schema: {type: string}
+              schema:
+                type: object
+                description: The OpenAPI 3.1 document, as YAML.
 components:
   parameters:
     id:
@@ -340,7 +358,7 @@ components:
       name: exposure
       in: query
       description: PNG exposure, `auto` or stops (e.g. `-1.5`).
-      schema: {type: string}
+      schema: {type: string, pattern: '^(auto|[+-]?([0-9]+\.?[0-9]*|\.[0-9]+)([eE][+-]?[0-9]+)?)$'}
     tonemap:
       name: tonemap
       in: query
@@ -414,7 +432,9 @@ components:
         camera: {type: integer, minimum: 0}
         supersample: {type: integer, minimum: 1}
         exposure:
-          type: [string, number]
+          oneOf:
+            - {type: string, const: auto}
+            - {type: number}
           description: '`auto` or stops.'
         tonemap: {type: string, enum: [aces, reinhard, clamp]}
       additionalProperties: false

@@ -287,7 +287,10 @@ async fn list_jobs(State(st): State<Shared>, Params(q): Params<ListQuery>) -> Re
             ))
         })?),
     };
-    let limit = q.limit.unwrap_or(100).min(MAX_LIST);
+    let limit = q.limit.unwrap_or(100);
+    if limit > MAX_LIST {
+        return Err(ApiError::Unprocessable(format!("limit={limit}: at most {MAX_LIST} jobs are listed at once")));
+    }
     let jobs = st
         .store
         .list()

@@ -532,6 +532,10 @@ fn cornell_as_gltf_glb_and_multipart_converges_to_the_clis_images() {
     let l = list.json();
     conforms("JobList", &l);
     assert_eq!(l["jobs"].as_array().unwrap().len(), 3);
+    assert_eq!(get(&s.url("/v1/jobs?limit=1")).json()["jobs"].as_array().unwrap().len(), 1);
+    let too_many = get(&s.url("/v1/jobs?limit=1001"));
+    assert_eq!(too_many.status, 422);
+    assert!(too_many.json()["detail"].as_str().unwrap().contains("at most 1000"));
     // The multipart job names its scene after the uploaded file.
     assert_eq!(job(&s, &ids[2])["scene"]["file"], "cornell.gltf");
 }

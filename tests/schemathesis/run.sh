@@ -54,7 +54,7 @@ curl -sf -X POST "http://127.0.0.1:$PORT/v1/jobs?elements=500&hemicube=32&width=
     -H 'Content-Type: model/gltf+json' --data-binary @"$ROOT/scenes/cornell.gltf" >/dev/null
 
 status=0
-"$VENV/bin/schemathesis" run "$ROOT/api/openapi.yaml" \
+"$VENV/bin/schemathesis" --config-file "${CONFIG:-$ROOT/tests/schemathesis/schemathesis.toml}" run "$ROOT/api/openapi.yaml" \
     --url "http://127.0.0.1:$PORT" \
     --checks all \
     --max-examples "$EXAMPLES" \
