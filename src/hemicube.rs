@@ -16,6 +16,8 @@
 //! neighbours fall just below the tangent plane and are clipped rather than z-fighting.
 
 use crate::analytic::point_to_polygon;
+use crate::mesh::draw::{DrawList, LEAF};
+use crate::mesh::NO_ELEMENT;
 use crate::raster::{self, Classify, ClipVertex, FixedVertex, Plane, Polygon, Viewport};
 use glam::{DVec3, Vec3};
 
@@ -24,6 +26,9 @@ pub const BACKGROUND: u32 = u32::MAX;
 /// Item-buffer value of a pixel that sees the non-radiating side of a single-sided face: the light
 /// landing there is absorbed.
 pub const OCCLUDER: u32 = u32::MAX - 1;
+
+/// Item-buffer flag of a pixel whose element is found after rendering, from the point it sees.
+const TREE: u32 = 1 << 31;
 
 /// The five faces, in the order their buffers are kept.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -151,9 +156,13 @@ struct FaceBuffer {
     face: FaceKind,
     /// Index of the face in [`FACES`] (the vertex face code).
     code: u8,
+    /// A row slot (element, "nothing seen", "a non-radiating back seen"), or [`TREE`] | `2 k + side`
+    /// for a pixel of draw triangle `k` that holds a tree.
     item: Vec<u32>,
     /// Depth key `1/w`: larger is nearer; 0 is "infinitely far".
     depth: Vec<f32>,
+    /// Root coordinates times the depth key, for pixels of draw triangles that hold a tree.
+    uv: Vec<[f32; 2]>,
 }
 
 /// The faces one thread renders, with its own share of the form-factor row.
@@ -191,15 +200,24 @@ fn vertex_face(p: Vec3, near: f32) -> u8 {
     }
 }
 
-/// Z-buffered item write of one projected triangle.
+/// Z-buffered item write of one projected triangle. With `UV`, each pixel it wins also keeps
+/// `Σ λ_k z_k (u_k, v_k)` from the vertices' `attr = z (u, v)` (root coordinates times the depth key
+/// `z = 1/w`), so that dividing by the pixel's depth gives the perspective-correct `(u, v)`.
 #[inline(always)]
-fn draw(buf: &mut FaceBuffer, vp: &Viewport, st: &[FixedVertex; 3], id: u32) {
+fn write<const UV: bool>(buf: &mut FaceBuffer, vp: &Viewport, st: &[FixedVertex; 3], attr: &[[f32; 2]; 3], id: u32) {
     let width = vp.width;
     raster::fill_fixed(st, width, 0..vp.height, |fr| {
         let i = fr.y * width + fr.x;
         if fr.z > buf.depth[i] {
             buf.depth[i] = fr.z;
             buf.item[i] = id;
+            if UV {
+                let l = fr.lambda;
+                buf.uv[i] = [
+                    l[0] * attr[0][0] + l[1] * attr[1][0] + l[2] * attr[2][0],
+                    l[0] * attr[0][1] + l[1] * attr[1][1] + l[2] * attr[2][1],
+                ];
+            }
         }
     });
 }
@@ -214,8 +232,9 @@ const INTERRUPT_CHECK_EVERY: usize = 4096;
 /// What every face group of one shot reads.
 struct Shot<'a> {
     local: &'a [Vec3],
-    tris: &'a [[u32; 3]],
-    ids: &'a [u32],
+    draw: &'a DrawList,
+    /// Per draw triangle: what its pixels hold (see [`FaceBuffer::item`]), or [`BACKGROUND`] to skip.
+    items: &'a [u32],
     vertex_face: &'a [u8],
     vertex_screen: &'a [FixedVertex],
     top_planes: [Plane; 5],
@@ -223,7 +242,7 @@ struct Shot<'a> {
     top_vp: Viewport,
     side_vp: Viewport,
     /// Row slot of "nothing seen"; the next one is "a non-radiating back seen".
-    background_slot: u32,
+    background_slot: usize,
 }
 
 impl FaceGroup {
@@ -232,27 +251,32 @@ impl FaceGroup {
     }
 
     fn render(&mut self, shot: &Shot<'_>, interrupted: &(dyn Fn() -> bool + Sync)) -> Result<(), Interrupted> {
-        let background = shot.background_slot;
-        let occluder = background + 1;
+        let background = shot.background_slot as u32;
         for b in &mut self.buffers {
             b.item.fill(background);
             b.depth.fill(0.0);
         }
         let (vf, vs) = (shot.vertex_face, shot.vertex_screen);
-        for (k, (t, &id)) in shot.tris.iter().zip(shot.ids).enumerate() {
+        for (k, (t, &id)) in shot.draw.tris.iter().zip(shot.items).enumerate() {
             if k % INTERRUPT_CHECK_EVERY == INTERRUPT_CHECK_EVERY - 1 && interrupted() {
                 return Err(Interrupted);
             }
             if id == BACKGROUND {
                 continue;
             }
-            let id = if id == OCCLUDER { occluder } else { id };
+            let tree = id & TREE != 0;
             let [i0, i1, i2] = t.map(|i| i as usize);
             let code = vf[i0];
             if (code as usize) < FACES.len() && code == vf[i1] && code == vf[i2] {
                 if let Some(b) = self.owns(code) {
                     let vp = if code == 0 { &shot.top_vp } else { &shot.side_vp };
-                    draw(&mut self.buffers[b], vp, &[vs[i0], vs[i1], vs[i2]], id);
+                    let st = [vs[i0], vs[i1], vs[i2]];
+                    let buf = &mut self.buffers[b];
+                    if tree {
+                        write::<true>(buf, vp, &st, &[[0.0, 0.0], [st[1].z, 0.0], [0.0, st[2].z]], id);
+                    } else {
+                        write::<false>(buf, vp, &st, &[[0.0; 2]; 3], id);
+                    }
                 }
                 continue;
             }
@@ -276,18 +300,39 @@ impl FaceGroup {
                     Classify::Inside => {}
                     Classify::Straddles(mask) => raster::clip(&mut poly, planes, mask),
                 }
-                raster::for_each_triangle(&poly, vp, |st| draw(buf, vp, &st.map(|v| v.snapped()), id));
+                raster::for_each_triangle(&poly, vp, |st| {
+                    let fixed = st.map(|v| v.snapped());
+                    if tree {
+                        // The clipped vertex's barycentrics in the root are its (1 − u − v, u, v).
+                        let attr = st.map(|v| [v.inv_w * v.bary[1], v.inv_w * v.bary[2]]);
+                        write::<true>(buf, vp, &fixed, &attr, id);
+                    } else {
+                        write::<false>(buf, vp, &fixed, &[[0.0; 2]; 3], id);
+                    }
+                });
             }
         }
         Ok(())
     }
 
-    /// Sums pixel weights per item into this group's row.
-    fn accumulate(&mut self, delta: &DeltaFormFactors) {
+    /// Sums pixel weights into this group's row: a pixel of a tree is resolved to the face that
+    /// holds the point `(u, v)` it sees.
+    fn accumulate(&mut self, delta: &DeltaFormFactors, draw: &DrawList, occluder: usize) {
         for buf in &self.buffers {
             let w = delta.weights(buf.face);
-            for (&id, &dw) in buf.item.iter().zip(w) {
-                self.row[id as usize] += dw;
+            for (i, (&id, &dw)) in buf.item.iter().zip(w).enumerate() {
+                let slot = if id & TREE == 0 {
+                    id as usize
+                } else {
+                    let k = ((id & !TREE) >> 1) as usize;
+                    let (uv, inv) = (buf.uv[i], 1.0 / buf.depth[i]);
+                    let face = draw.locate(k, uv[0] * inv, uv[1] * inv);
+                    match draw.elements[face as usize][(id & 1) as usize] {
+                        NO_ELEMENT => occluder,
+                        e => e as usize,
+                    }
+                };
+                self.row[slot] += dw;
             }
         }
     }
@@ -302,9 +347,10 @@ pub struct Hemicube {
     /// Σ of all pixel weights (1 to rounding).
     total: f64,
     groups: [FaceGroup; 2],
-    /// Per-shot scratch: each vertex's face code and projection.
+    /// Per-shot scratch: each vertex's face code and projection, each draw triangle's item.
     vertex_face: Vec<u8>,
     vertex_screen: Vec<FixedVertex>,
+    items: Vec<u32>,
 }
 
 impl Hemicube {
@@ -318,7 +364,13 @@ impl Hemicube {
                 .map(|&i| {
                     let f = FACES[i];
                     let n = if f.is_top() { r * r } else { r * r / 2 };
-                    FaceBuffer { face: f, code: i as u8, item: vec![BACKGROUND; n], depth: vec![0.0; n] }
+                    FaceBuffer {
+                        face: f,
+                        code: i as u8,
+                        item: vec![BACKGROUND; n],
+                        depth: vec![0.0; n],
+                        uv: vec![[0.0; 2]; n],
+                    }
                 })
                 .collect(),
             row: vec![0.0; elements + 2],
@@ -329,6 +381,7 @@ impl Hemicube {
             groups: [group(&[0, 1]), group(&[2, 3, 4])],
             vertex_face: Vec::new(),
             vertex_screen: Vec::new(),
+            items: Vec::new(),
         }
     }
 
@@ -337,15 +390,15 @@ impl Hemicube {
     }
 
     /// Renders the item buffers and sums one row of form factors (read it with [`Hemicube::drain`]).
-    /// `local` holds every vertex in the shooter's frame (eye at the origin, normal +z); `tris[k]` is
-    /// drawn with id `ids[k]` (an element, [`OCCLUDER`], or [`BACKGROUND`] to skip). Geometry closer
-    /// than `near` along a face's axis is clipped. `interrupted` is polled every few thousand
-    /// triangles; on interruption the row is left empty.
+    /// `local` holds the draw list's vertices in the shooter's frame (eye at the origin, normal +z);
+    /// draw triangle `k` shows side `sides[k]` (0 front, 1 back), or is an [`OCCLUDER`], or is skipped
+    /// ([`BACKGROUND`]). Geometry closer than `near` along a face's axis is clipped. `interrupted` is
+    /// polled every few thousand triangles; on interruption the row is left empty.
     pub fn render(
         &mut self,
         local: &[Vec3],
-        tris: &[[u32; 3]],
-        ids: &[u32],
+        draw: &DrawList,
+        sides: &[u32],
         near: f32,
         interrupted: &(dyn Fn() -> bool + Sync),
     ) -> Result<Coverage, Interrupted> {
@@ -377,20 +430,33 @@ impl Hemicube {
             };
             self.vertex_screen.push(screen);
         }
+        // A single face's pixels name its row slot at once; a tree's name the triangle and side.
+        let occluder = (self.groups[0].row.len() - 1) as u32;
+        self.items.clear();
+        self.items.extend(sides.iter().enumerate().map(|(k, &side)| match side {
+            BACKGROUND => BACKGROUND,
+            OCCLUDER => occluder,
+            _ if draw.is_tree(k) => TREE | (2 * k as u32 + side),
+            _ => match draw.elements[(draw.roots[k] & !LEAF) as usize][side as usize] {
+                NO_ELEMENT => occluder,
+                e => e,
+            },
+        }));
         let shot = Shot {
             local,
-            tris,
-            ids,
+            draw,
+            items: &self.items,
             vertex_face: &self.vertex_face,
             vertex_screen: &self.vertex_screen,
             top_planes: [common[0], common[1], common[2], common[3], Plane { c: [0.0, 1.0, 1.0, 0.0], k: 0.0 }],
             side_planes: [common[0], common[1], common[2], common[3], Plane { c: [0.0, 1.0, 0.0, 0.0], k: 0.0 }],
             top_vp,
             side_vp,
-            background_slot: (self.groups[0].row.len() - 2) as u32,
+            background_slot: self.groups[0].row.len() - 2,
         };
         let delta = &self.delta;
-        let run = |g: &mut FaceGroup| g.render(&shot, interrupted).map(|()| g.accumulate(delta));
+        let background = shot.background_slot;
+        let run = |g: &mut FaceGroup| g.render(&shot, interrupted).map(|()| g.accumulate(delta, draw, background + 1));
         let [g0, g1] = &mut self.groups;
         let (a, b) = rayon::join(|| run(g0), || run(g1));
         let n = g0.row.len() - 2;
@@ -479,7 +545,7 @@ mod tests {
         let ids: Vec<u32> = (0..tris.len() as u32).collect();
         for r in [8, 50, 128] {
             let mut h = Hemicube::new(r, tris.len());
-            let cov = h.render(&c, &tris, &ids, 1e-4, &|| false).unwrap();
+            let cov = h.render(&c, &DrawList::flat(&tris, &ids), &vec![0; tris.len()], 1e-4, &|| false).unwrap();
             let mut touched = Vec::new();
             h.drain(|j, _| touched.push(j));
             assert!(cov.escaped == 0.0, "R = {r}: {cov:?}");
@@ -496,13 +562,14 @@ mod tests {
         let tris = [[0, 1, 2]];
         let verts = [Vec3::new(-5.0, -5.0, -0.1), Vec3::new(5.0, -5.0, -0.1), Vec3::new(0.0, 5.0, -2.0)];
         let mut h = Hemicube::new(16, 1);
-        let cov = h.render(&verts, &tris, &[0], 1e-4, &|| false).unwrap();
+        let one = DrawList::flat(&tris, &[0]);
+        let cov = h.render(&verts, &one, &[0], 1e-4, &|| false).unwrap();
         h.drain(|_, _| panic!("nothing is visible"));
         assert_eq!(cov.elements, 0.0);
         assert!((cov.escaped - 1.0).abs() < 1e-6);
         // Straddling the tangent plane: only the upper part counts, and it lands on side faces only.
         let verts = [Vec3::new(-5.0, 1.0, -1.0), Vec3::new(5.0, 1.0, -1.0), Vec3::new(0.0, 1.0, 1.0)];
-        h.render(&verts, &tris, &[0], 1e-4, &|| false).unwrap();
+        h.render(&verts, &one, &[0], 1e-4, &|| false).unwrap();
         let mut f = [0.0; 1];
         h.drain(|j, v| f[j] += v);
         let exact = crate::analytic::point_to_polygon(
@@ -519,6 +586,6 @@ mod tests {
         let tris = vec![[0u32, 1, 2]; 10_000];
         let ids = vec![0u32; 10_000];
         let mut h = Hemicube::new(8, 1);
-        assert_eq!(h.render(&verts, &tris, &ids, 1e-4, &|| true), Err(Interrupted));
+        assert_eq!(h.render(&verts, &DrawList::flat(&tris, &ids), &ids, 1e-4, &|| true), Err(Interrupted));
     }
 }

@@ -291,9 +291,10 @@ pub struct Solver<'m> {
     unshot: Vec<Rgb>,
     /// Power of each point light not yet shot (all of it until its one shot), W.
     light_unshot: Vec<Rgb>,
+    /// Per-shot scratch: the draw list's vertices in the shooter's frame, and the side of each draw
+    /// triangle the eye sees.
     local: Vec<Vec3>,
-    tris: Vec<[u32; 3]>,
-    ids: Vec<u32>,
+    sides: Vec<u32>,
     shots: u64,
     /// Times each patch has shot.
     patch_shots: Vec<u32>,
@@ -371,9 +372,8 @@ impl<'m> Solver<'m> {
             radiosity,
             unshot,
             light_unshot,
-            local: vec![Vec3::ZERO; mesh.positions.len()],
-            tris: mesh.faces.iter().map(|f| f.v).collect(),
-            ids: vec![0; mesh.faces.len()],
+            local: vec![Vec3::ZERO; mesh.draw.positions.len()],
+            sides: vec![0; mesh.draw.tris.len()],
             shots: 0,
             patch_shots: vec![0; mesh.patches.len()],
             visibility: needs_rays.then(|| Visibility::new(mesh)),
@@ -533,16 +533,23 @@ impl<'m> Solver<'m> {
         let (ux, uy) = normal.any_orthonormal_pair();
         let (sin, cos) = turn.sin_cos();
         let (tx, ty) = (ux * cos + uy * sin, uy * cos - ux * sin);
-        for (l, p) in self.local.iter_mut().zip(&mesh.positions) {
+        for (l, p) in self.local.iter_mut().zip(&mesh.draw.positions) {
             let d: DVec3 = *p - eye;
             *l = Vec3::new(d.dot(tx) as f32, d.dot(ty) as f32, d.dot(normal) as f32);
         }
-        for (id, f) in self.ids.iter_mut().zip(&mesh.faces) {
-            let e = mesh.element_facing(f, eye);
-            *id = if e == NO_ELEMENT { OCCLUDER } else { e };
+        // A draw triangle's faces are coplanar: one of them tells which side the eye sees.
+        for (side, &f) in self.sides.iter_mut().zip(&mesh.draw.face) {
+            let f = &mesh.faces[f as usize];
+            *side = if f.normal.dot(eye) - f.offset > 0.0 {
+                0
+            } else if f.back == NO_ELEMENT {
+                OCCLUDER
+            } else {
+                1
+            };
         }
         let near = (NEAR_FRACTION * size) as f32;
-        self.hemicube.render(&self.local, &self.tris, &self.ids, near, interrupted)
+        self.hemicube.render(&self.local, &mesh.draw, &self.sides, near, interrupted)
     }
 
     /// The form factors `F_ij` from the centroid of element `i` to every element it sees (one

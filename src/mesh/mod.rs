@@ -12,6 +12,7 @@
 //! within a smoothing group (same surface and side, normals within [`CREASE_ANGLE_DEG`], and the
 //! file's own normals agreeing), so light never bleeds across creases or between materials.
 
+pub mod draw;
 pub mod refine;
 
 use crate::color::Rgb;
@@ -149,6 +150,8 @@ pub struct Mesh {
     textures: std::sync::Arc<Vec<Texture>>,
     /// Point and spot lights (they shoot, but have no elements).
     pub lights: Vec<crate::scene::PointLight>,
+    /// The triangles the hemicube draws (patch triangles, resolved to elements per pixel).
+    pub draw: draw::DrawList,
 }
 
 /// How to mesh.
@@ -353,7 +356,7 @@ fn weld(scene: &Scene) -> (Vec<DVec3>, Vec<Tri>, MeshStats, Vec<SurfaceInfo>) {
                 Some(u) => t.map(|i| u[i as usize]),
                 None => [glam::Vec2::ZERO; 3],
             });
-            tris.push(Tri { v, n: normals, surface: si as u32, tag: 0, split: 0, uv });
+            tris.push(Tri::new(v, normals, si as u32, uv));
         }
         surfaces.push(SurfaceInfo {
             source: s.source.clone(),
@@ -420,6 +423,7 @@ fn assemble(
     }
     let (corner_group, group_count) = smoothing_groups(&positions, &faces, &elements, &tris);
     let (patches, patch_elements) = make_patches(&mut elements, &tris);
+    let draw = draw::DrawList::build(&positions, &tris, &faces, draw::MAX_TREE_HEIGHT);
     Mesh {
         positions,
         faces,
@@ -437,6 +441,7 @@ fn assemble(
         tris,
         textures,
         lights: Vec::new(),
+        draw,
     }
 }
 

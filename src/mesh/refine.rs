@@ -22,6 +22,21 @@ pub struct Tri {
     pub split: u8,
     /// Corner texture coordinates, sets 0 and 1 (zero when the surface has none).
     pub uv: [[Vec2; 3]; 2],
+    /// Where the triangle sits in the bisection tree of the shooting patch it came from: bit `k` of
+    /// `path` says which child it took at split `k` (0: the one holding the split edge's first
+    /// vertex); `depth` splits in all, [`LOST`] once too deep to record.
+    pub path: u32,
+    pub depth: u8,
+}
+
+/// [`Tri::depth`] of a triangle split more than 31 times below its patch: no tree is recorded.
+pub const LOST: u8 = u8::MAX;
+
+impl Tri {
+    /// A triangle of the input: no splits recorded yet.
+    pub fn new(v: [u32; 3], n: [Vec3; 3], surface: u32, uv: [[Vec2; 3]; 2]) -> Self {
+        Tri { v, n, surface, tag: 0, split: 0, uv, path: 0, depth: 0 }
+    }
 }
 
 /// Counts for reports and tuning.
@@ -75,6 +90,8 @@ impl Bisector<'_> {
         let split = t.split.saturating_sub(1);
         let uv = |k: usize| (t.uv[k][ia], t.uv[k][ib], t.uv[k][ic], (t.uv[k][ia] + t.uv[k][ib]) * 0.5);
         let (u0, u1) = (uv(0), uv(1));
+        let depth = if t.depth >= 31 { LOST } else { t.depth + 1 };
+        let path1 = if depth == LOST { 0 } else { t.path | (1 << t.depth) };
         [
             Tri {
                 v: [a, m, c],
@@ -83,6 +100,8 @@ impl Bisector<'_> {
                 tag: t.tag,
                 split,
                 uv: [[u0.0, u0.3, u0.2], [u1.0, u1.3, u1.2]],
+                path: t.path,
+                depth,
             },
             Tri {
                 v: [m, b, c],
@@ -91,6 +110,8 @@ impl Bisector<'_> {
                 tag: t.tag,
                 split,
                 uv: [[u0.3, u0.1, u0.2], [u1.3, u1.1, u1.2]],
+                path: path1,
+                depth,
             },
         ]
     }
@@ -168,6 +189,7 @@ pub fn two_level(
     let (mut coarse, p1) = uniform(positions, input, h * patch_scale.max(1.0), limit)?;
     for (i, t) in coarse.iter_mut().enumerate() {
         t.tag = i as u32;
+        (t.path, t.depth) = (0, 0);
     }
     if patch_scale <= 1.0 {
         return Some((coarse, p1));
@@ -266,7 +288,7 @@ mod tests {
             DVec3::new(1.0, 1.0, 0.0),
             DVec3::new(0.0, 1.0, 0.0),
         ];
-        let t = |v| Tri { v, n: [Vec3::ZERO; 3], surface: 0, tag: 0, split: 0, uv: [[Vec2::ZERO; 3]; 2] };
+        let t = |v| Tri::new(v, [Vec3::ZERO; 3], 0, [[Vec2::ZERO; 3]; 2]);
         (p, vec![t([0, 1, 2]), t([0, 2, 3])])
     }
 
@@ -352,7 +374,7 @@ mod tests {
                     let d = angles[((i + 1) % n) as usize] - angles[i as usize];
                     d.rem_euclid(std::f64::consts::TAU) < std::f64::consts::PI - 0.1
                 })
-                .map(|i| Tri { v: [0, i + 1, (i + 1) % n + 1], n: [Vec3::ZERO; 3], surface: 0, tag: 0, split: 0, uv: [[Vec2::ZERO; 3]; 2] })
+                .map(|i| Tri::new([0, i + 1, (i + 1) % n + 1], [Vec3::ZERO; 3], 0, [[Vec2::ZERO; 3]; 2]))
                 .collect();
             prop_assume!(!tris.is_empty());
             let (out, _) = uniform(&mut p, &tris, h, usize::MAX).unwrap();
