@@ -141,6 +141,19 @@ fn light_solid_angle(light: &crate::scene::PointLight) -> f64 {
     }
 }
 
+/// At most this many numbers (8 bytes each) of near-field factors are kept between shots: 64 MiB.
+/// A patch usually shoots several times, and its factors depend on geometry only.
+const NEAR_CACHE_ENTRIES: usize = 8 << 20;
+
+/// The near field of one patch: its near receivers `(j, at)` in grid order, and for each receiver
+/// with any light (`at != u32::MAX`) the factors `F_je` to the patch's elements at
+/// `factors[at..at + members]`.
+#[derive(Clone, Default)]
+struct NearRows {
+    entries: Vec<(u32, u32)>,
+    factors: Vec<f64>,
+}
+
 /// A uniform grid over element centroids, to find the elements near a point without a scan.
 struct NearGrid {
     cell: f64,
@@ -304,8 +317,12 @@ pub struct Solver<'m> {
     row: Vec<(u32, f64)>,
     near: Vec<f64>,
     near_list: Vec<u32>,
-    /// Elements near each patch's centre (a superset of its near field), found once per patch.
-    near_cache: Vec<Option<Vec<u32>>>,
+    /// Each patch's exact near-field factors, found at its first shot and kept while the cache
+    /// holds fewer than [`NEAR_CACHE_ENTRIES`] numbers in all (`near_cached`).
+    near_cache: Vec<Option<NearRows>>,
+    near_cached: usize,
+    /// Per-shot scratch: radiosity (channel sum) of each of the shooter's elements, 0 if unlit.
+    weights: Vec<f64>,
     near_grid: Option<NearGrid>,
     max_element_size: f64,
     /// Per-shot scratch: the shooting patch's lit elements (centroid, normal, corners, radiosity).
@@ -381,6 +398,8 @@ impl<'m> Solver<'m> {
             near: vec![-1.0; n],
             near_list: Vec::new(),
             near_cache: vec![None; if settings_hybrid { mesh.patches.len() } else { 0 }],
+            near_cached: 0,
+            weights: Vec::new(),
             near_grid: settings_hybrid.then(|| NearGrid::new(mesh)),
             max_element_size: mesh.elements.iter().map(|e| e.area.sqrt()).fold(0.0, f64::max),
             sources: Vec::new(),
@@ -757,64 +776,149 @@ impl<'m> Solver<'m> {
     /// point-to-polygon factors times ray-cast visibility, through reciprocity
     /// `F_Pj = F_jP A_j / A_P`, and keeps the row's total within what the hemicube saw landing on
     /// elements (so no energy is created). Returns the updated coverage.
-    fn replace_near_field(&mut self, i: usize, eye: DVec3, eye_normal: DVec3, mut cov: Coverage) -> Coverage {
+    fn replace_near_field(&mut self, i: usize, eye: DVec3, eye_normal: DVec3, cov: Coverage) -> Coverage {
         let mesh = self.mesh;
-        let Some(vis) = &self.visibility else { return cov };
         let patch = &mesh.patches[i];
-        let size_p = patch.area.sqrt();
-        let all = self.settings.form_factors == FormFactors::Raycast;
+        let members = &mesh.patch_elements[patch.first as usize..(patch.first + patch.count) as usize];
         // The patch's power is spread over its elements as their received power is; each lit
         // element is a source of its own for the exact near-field transfer.
-        let members = &mesh.patch_elements[patch.first as usize..(patch.first + patch.count) as usize];
-        self.sources.clear();
         let mut total = 0.0;
+        self.weights.clear();
         for &e in members {
             let el = &mesh.elements[e as usize];
             let w = self.radiosity[e as usize].sum() * el.area;
-            if w > 0.0 {
-                let f = &mesh.faces[el.face as usize];
-                let mut corners = f.v.map(|v| mesh.positions[v as usize]);
-                if el.side == crate::mesh::Side::Back {
-                    corners.swap(1, 2);
-                }
-                self.sources.push((el.centroid, el.normal, corners, w / el.area));
-                total += w;
-            }
+            self.weights.push(if w > 0.0 { w / el.area } else { 0.0 });
+            total += w.max(0.0);
         }
-        if total <= 0.0 {
+        if total <= 0.0 || self.visibility.is_none() {
             return cov;
         }
         self.near_list.clear();
-        // Candidates: every element when raycasting, else those the grid finds near the patch.
-        let candidates: Vec<u32> = if all {
-            Vec::new()
+        if self.settings.form_factors == FormFactors::Raycast {
+            self.raycast_row(i, eye, eye_normal, total);
         } else {
-            let cached = self.near_cache[i].take();
-            cached.unwrap_or_else(|| {
-                let radius = NEAR_FIELD * size_p.max(self.max_element_size);
-                self.near_grid.as_ref().map_or_else(Vec::new, |g| g.query(patch.centroid, radius))
+            // F_Pj = A_j Σ_e (B_e / Σ B A) F_je: the exact factors F_je depend on geometry only, so
+            // they are found once per patch (in parallel) and weighted by each shot's radiosity.
+            let rows = match self.near_cache[i].take() {
+                Some(rows) => rows,
+                None => self.near_rows(i),
+            };
+            let k = members.len();
+            for &(j, at) in &rows.entries {
+                let mut f = 0.0;
+                if at != u32::MAX {
+                    let factors = &rows.factors[at as usize..at as usize + k];
+                    for (b, fe) in self.weights.iter().zip(factors) {
+                        f += b * fe;
+                    }
+                }
+                self.near[j as usize] = f * mesh.elements[j as usize].area / total;
+                self.near_list.push(j);
+            }
+            let size = rows.entries.len() + rows.factors.len();
+            if self.near_cached + size <= NEAR_CACHE_ENTRIES {
+                self.near_cached += size;
+                self.near_cache[i] = Some(rows);
+            }
+        }
+        self.merge_near_field(cov)
+    }
+
+    /// The exact factors `F_je` from every near receiver `j` of patch `i` to each of its elements
+    /// `e`: contour integral from the receiver's centroid (Baum et al. 1989) times one shadow ray
+    /// between the centroids (Wallace et al. 1989).
+    fn near_rows(&self, i: usize) -> NearRows {
+        use rayon::prelude::*;
+        let mesh = self.mesh;
+        let Some(vis) = &self.visibility else { return NearRows::default() };
+        let patch = &mesh.patches[i];
+        let size_p = patch.area.sqrt();
+        let members = &mesh.patch_elements[patch.first as usize..(patch.first + patch.count) as usize];
+        let sources: Vec<(DVec3, DVec3, [DVec3; 3])> = members
+            .iter()
+            .map(|&e| {
+                let el = &mesh.elements[e as usize];
+                let mut corners = mesh.faces[el.face as usize].v.map(|v| mesh.positions[v as usize]);
+                if el.side == crate::mesh::Side::Back {
+                    corners.swap(1, 2);
+                }
+                (el.centroid, el.normal, corners)
             })
-        };
-        let all_elements: Vec<u32>;
-        let list: &[u32] = if all {
-            all_elements = (0..mesh.elements.len() as u32).collect();
-            &all_elements
-        } else {
-            &candidates
-        };
-        for &j in list {
-            let j = j as usize;
+            .collect();
+        let radius = NEAR_FIELD * size_p.max(self.max_element_size);
+        let candidates = self.near_grid.as_ref().map_or_else(Vec::new, |g| g.query(patch.centroid, radius));
+        let per_receiver: Vec<(u32, Option<Vec<f64>>)> = candidates
+            .par_iter()
+            .filter_map(|&j| {
+                let e = &mesh.elements[j as usize];
+                if e.patch as usize == i || mesh.buried.get(j as usize).copied().unwrap_or(false) {
+                    return None;
+                }
+                let d = e.centroid - patch.centroid;
+                if d.length_squared() > (NEAR_FIELD * size_p.max(e.area.sqrt())).powi(2) {
+                    return None;
+                }
+                let factors: Vec<f64> = sources
+                    .iter()
+                    .map(|&(c, n, corners)| {
+                        let to = c - e.centroid;
+                        if n.dot(to) >= 0.0 || e.normal.dot(to) <= 0.0 {
+                            return 0.0;
+                        }
+                        let poly = crate::analytic::clip_to_hemisphere(e.centroid, e.normal, &corners);
+                        if poly.len() < 3 {
+                            return 0.0;
+                        }
+                        let unoccluded = crate::analytic::point_to_polygon(e.centroid, e.normal, &poly);
+                        if unoccluded > 0.0 && vis.clear(e.centroid, e.normal, c, n) {
+                            unoccluded
+                        } else {
+                            0.0
+                        }
+                    })
+                    .collect();
+                Some((j, factors.iter().any(|&f| f > 0.0).then_some(factors)))
+            })
+            .collect();
+        let mut rows = NearRows::default();
+        for (j, factors) in per_receiver {
+            match factors {
+                Some(f) => {
+                    rows.entries.push((j, rows.factors.len() as u32));
+                    rows.factors.extend(f);
+                }
+                None => rows.entries.push((j, u32::MAX)),
+            }
+        }
+        rows
+    }
+
+    /// [`FormFactors::Raycast`]: every receiver exact. Near ones as in [`Self::near_rows`], far ones
+    /// from the eye point to the receiver's polygon (a fine source this far out) times one shadow ray.
+    fn raycast_row(&mut self, i: usize, eye: DVec3, eye_normal: DVec3, total: f64) {
+        let mesh = self.mesh;
+        let Some(vis) = &self.visibility else { return };
+        let patch = &mesh.patches[i];
+        let size_p = patch.area.sqrt();
+        let members = &mesh.patch_elements[patch.first as usize..(patch.first + patch.count) as usize];
+        self.sources.clear();
+        for (&e, &b) in members.iter().zip(&self.weights) {
+            let el = &mesh.elements[e as usize];
+            if b > 0.0 {
+                let mut corners = mesh.faces[el.face as usize].v.map(|v| mesh.positions[v as usize]);
+                if el.side == crate::mesh::Side::Back {
+                    corners.swap(1, 2);
+                }
+                self.sources.push((el.centroid, el.normal, corners, b));
+            }
+        }
+        for j in 0..mesh.elements.len() {
             let e = &mesh.elements[j];
             if e.patch as usize == i || mesh.buried.get(j).copied().unwrap_or(false) {
                 continue;
             }
             let d = e.centroid - patch.centroid;
             if d.length_squared() > (NEAR_FIELD * size_p.max(e.area.sqrt())).powi(2) {
-                // Far field: the hemicube's, or when raycasting the exact factor from the eye point to
-                // the receiver's polygon (a fine source this far out), times one shadow ray.
-                if !all {
-                    continue;
-                }
                 let to = e.centroid - eye;
                 if eye_normal.dot(to) <= 0.0 || e.normal.dot(to) >= 0.0 {
                     continue;
@@ -832,8 +936,6 @@ impl<'m> Solver<'m> {
                 self.near_list.push(j as u32);
                 continue;
             }
-            // F_Pj = A_j Σ_e (B_e / Σ B A) F_je, F_je exact from the receiver's centroid to element e,
-            // times a shadow ray between the centroids.
             let mut f = 0.0;
             for &(c, n, corners, b) in &self.sources {
                 let to = c - e.centroid;
@@ -852,9 +954,11 @@ impl<'m> Solver<'m> {
             self.near[j] = f * e.area / total;
             self.near_list.push(j as u32);
         }
-        if !all {
-            self.near_cache[i] = Some(candidates);
-        }
+    }
+
+    /// Puts the near-field factors in `near`/`near_list` into the row in place of the hemicube's.
+    fn merge_near_field(&mut self, mut cov: Coverage) -> Coverage {
+        let all = self.settings.form_factors == FormFactors::Raycast;
         // Hemicube entries of near receivers give way to the exact ones.
         let near = &self.near;
         self.row.retain(|&(j, _)| near[j as usize] < 0.0);
