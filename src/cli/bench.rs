@@ -36,6 +36,10 @@ pub struct BenchArgs {
     /// prints how much faster hemirad reaches each error (tests/pathtrace/README.md).
     #[arg(long)]
     path_tracer: Option<PathBuf>,
+    /// Mitsuba variant for `--path-tracer` (`llvm_ad_rgb` is its fastest on CPU; `scalar_rgb` runs
+    /// where its LLVM JIT does not).
+    #[arg(long, default_value = "llvm_ad_rgb")]
+    path_tracer_variant: String,
 }
 
 /// One line of results: a run's state at one checkpoint.
@@ -197,7 +201,9 @@ pub fn run(args: BenchArgs, peak: &dyn Fn() -> (usize, usize)) -> Result<()> {
     let mem_exp = bench::fitted_exponent(&scale_rows.iter().map(|&(n, _, m)| (n as f64, m as f64)).collect::<Vec<_>>());
 
     let pt = match (&args.path_tracer, &traced) {
-        (Some(py), Some(t)) => path_tracer_constant(py, t).map_err(|e| eprintln!("path tracer: {e:#}")).ok(),
+        (Some(py), Some(t)) => {
+            path_tracer_constant(py, &args.path_tracer_variant, t).map_err(|e| eprintln!("path tracer: {e:#}")).ok()
+        }
         _ => None,
     };
 
@@ -205,7 +211,7 @@ pub fn run(args: BenchArgs, peak: &dyn Fn() -> (usize, usize)) -> Result<()> {
     print!("{table}");
     std::fs::write(args.out.join("bench.txt"), &table)?;
     std::fs::write(args.out.join("bench.csv"), csv(&rows, &scale_rows))?;
-    plot(&rows, pt, &args.out.join("bench.png"))?;
+    plot(&rows, pt.map(|c| (c, args.path_tracer_variant.as_str())), &args.out.join("bench.png"))?;
     eprintln!(
         "bench finished in {:.0} s; wrote {}, bench.csv, bench.png",
         started.elapsed().as_secs_f64(),
@@ -270,7 +276,7 @@ fn rows_for(
 
 /// `e² · t` of the path tracer (its error falls as spp^-½, so time ∝ 1/e²), measured on a short
 /// render against the converged reference.
-fn path_tracer_constant(python: &Path, traced: &PathTraced) -> Result<f64> {
+fn path_tracer_constant(python: &Path, variant: &str, traced: &PathTraced) -> Result<f64> {
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
     let dir = tempfile_dir()?;
     let out = dir.join("pt.exr");
@@ -287,6 +293,8 @@ fn path_tracer_constant(python: &Path, traced: &PathTraced) -> Result<f64> {
             "64",
             "--mask-spp",
             "1",
+            "--variant",
+            variant,
         ])
         .arg("--out")
         .arg(&out)
@@ -304,7 +312,7 @@ fn path_tracer_constant(python: &Path, traced: &PathTraced) -> Result<f64> {
         .and_then(|b| serde_json::from_slice(&b).ok())
         .unwrap_or_default();
     let seconds = json["render_seconds"].as_f64().unwrap_or(wall);
-    eprintln!("path tracer: 64 spp in {seconds:.2} s, {:.2} % error off the light", e * 100.0);
+    eprintln!("path tracer ({variant}): 64 spp in {seconds:.2} s, {:.2} % error off the light", e * 100.0);
     Ok(e * e * seconds)
 }
 
@@ -427,7 +435,7 @@ type SeriesKey = (usize, usize, usize);
 /// Embedded so the plot draws the same everywhere (DejaVu Sans; licence beside it in benches/assets).
 const FONT: &[u8] = include_bytes!("../../benches/assets/DejaVuSans.ttf");
 
-fn plot(rows: &[Row], pt: Option<f64>, path: &Path) -> Result<()> {
+fn plot(rows: &[Row], pt: Option<(f64, &str)>, path: &Path) -> Result<()> {
     use plotters::prelude::*;
     use plotters::style::register_font;
     let _ = register_font("sans-serif", FontStyle::Normal, FONT);
@@ -485,20 +493,24 @@ fn plot(rows: &[Row], pt: Option<f64>, path: &Path) -> Result<()> {
                     .draw_series(pts.iter().map(|&p| Circle::new(p, 3, color.filled())))
                     .map_err(|e| anyhow::anyhow!("{e:?}"))?;
             }
-            if let Some(c) = pt {
+            if let Some((c, variant)) = pt {
                 // e = sqrt(c / t) for the path tracer.
-                let line: Vec<(f64, f64)> = (0..50)
-                    .map(|i| tmin * 0.5 * (tmax * 4.0 / tmin).powf(i as f64 / 49.0))
+                // Only where it is inside the chart: plotters draws points outside it on the border.
+                let top = (emax * 1.5).max(emin * 2.0);
+                let line: Vec<(f64, f64)> = (0..200)
+                    .map(|i| tmin * 0.5 * (tmax * 4.0 / tmin).powf(i as f64 / 199.0))
                     .map(|t| (t, (c / t).sqrt() * 100.0))
+                    .filter(|&(_, e)| e <= top)
                     .collect();
                 chart
                     .draw_series(LineSeries::new(line, BLACK.stroke_width(2)))
                     .map_err(|e| anyhow::anyhow!("{e:?}"))?
-                    .label("path tracer (Mitsuba 3, 2 threads)")
+                    .label(format!("path tracer (Mitsuba 3 {variant}, 2 threads)"))
                     .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], BLACK.stroke_width(2)));
             }
             chart
                 .configure_series_labels()
+                .position(SeriesLabelPosition::LowerLeft)
                 .background_style(WHITE.mix(0.8))
                 .border_style(BLACK)
                 .label_font(("sans-serif", 14))
