@@ -21,7 +21,7 @@
 
 use crate::analytic::{clip_to_hemisphere, point_to_polygon};
 use crate::color::Rgb;
-use crate::mesh::{Element, Mesh, Side};
+use crate::mesh::{Mesh, Side};
 use crate::visibility::Visibility;
 use glam::DVec3;
 use rayon::prelude::*;
@@ -57,17 +57,6 @@ fn sample_points(tri: [DVec3; 3], level: u32, out: &mut Vec<DVec3>) {
     }
 }
 
-fn corners(mesh: &Mesh, e: &Element) -> [DVec3; 3] {
-    let f = &mesh.faces[e.face as usize];
-    let p = f.v.map(|i| mesh.positions[i as usize]);
-    // Wind the back side's polygon the other way so its normal is the element's.
-    if e.side == Side::Back {
-        [p[0], p[2], p[1]]
-    } else {
-        p
-    }
-}
-
 /// Unoccluded form factor from point `x` (normal `n`) to element polygon `poly` with normal `nj`:
 /// zero unless `x` sees `poly`'s radiating side.
 fn point_factor(x: DVec3, n: DVec3, poly: &[DVec3; 3], nj: DVec3) -> f64 {
@@ -84,14 +73,14 @@ fn point_factor(x: DVec3, n: DVec3, poly: &[DVec3; 3], nj: DVec3) -> f64 {
 /// One row: `F_ij` for every `j`, as (j, F) with F > 0.
 fn row(mesh: &Mesh, vis: &Visibility, samples: &[[Vec<DVec3>; 3]], i: usize) -> Vec<(u32, f32)> {
     let ei = &mesh.elements[i];
-    let pi = corners(mesh, ei);
+    let pi = mesh.polygon(ei);
     let size_i = ei.area.sqrt();
     let mut out = Vec::new();
     for (j, ej) in mesh.elements.iter().enumerate() {
         if j == i || ej.face == ei.face {
             continue;
         }
-        let pj = corners(mesh, ej);
+        let pj = mesh.polygon(ej);
         // Entirely behind i's tangent plane, or i entirely behind j's radiating side: nothing passes.
         if pj.iter().all(|p| ei.normal.dot(*p - ei.centroid) <= 0.0)
             || pi.iter().all(|p| ej.normal.dot(*p - ej.centroid) <= 0.0)
@@ -161,7 +150,7 @@ pub fn solve(mesh: &Mesh) -> Reference {
         .elements
         .iter()
         .map(|e| {
-            let c = corners(mesh, e);
+            let c = mesh.polygon(e);
             let mut s = [Vec::new(), Vec::new(), Vec::new()];
             for (level, out) in s.iter_mut().enumerate() {
                 sample_points(c, level as u32, out);

@@ -154,6 +154,26 @@ struct NearRows {
     factors: Vec<f64>,
 }
 
+/// The form factor from receiver `e`'s centroid to a source element (centroid `c`, normal `n`,
+/// polygon `corners`): the exact unoccluded point-to-polygon factor (Baum et al. 1989) times one
+/// shadow ray between the centroids (Wallace et al. 1989); zero unless each faces the other.
+fn element_factor(vis: &Visibility, e: &crate::mesh::Element, c: DVec3, n: DVec3, corners: &[DVec3; 3]) -> f64 {
+    let to = c - e.centroid;
+    if n.dot(to) >= 0.0 || e.normal.dot(to) <= 0.0 {
+        return 0.0;
+    }
+    let poly = crate::analytic::clip_to_hemisphere(e.centroid, e.normal, corners);
+    if poly.len() < 3 {
+        return 0.0;
+    }
+    let unoccluded = crate::analytic::point_to_polygon(e.centroid, e.normal, &poly);
+    if unoccluded > 0.0 && vis.clear(e.centroid, e.normal, c, n) {
+        unoccluded
+    } else {
+        0.0
+    }
+}
+
 /// A uniform grid over element centroids, to find the elements near a point without a scan.
 struct NearGrid {
     cell: f64,
@@ -838,11 +858,7 @@ impl<'m> Solver<'m> {
             .iter()
             .map(|&e| {
                 let el = &mesh.elements[e as usize];
-                let mut corners = mesh.faces[el.face as usize].v.map(|v| mesh.positions[v as usize]);
-                if el.side == crate::mesh::Side::Back {
-                    corners.swap(1, 2);
-                }
-                (el.centroid, el.normal, corners)
+                (el.centroid, el.normal, mesh.polygon(el))
             })
             .collect();
         let radius = NEAR_FIELD * size_p.max(self.max_element_size);
@@ -858,25 +874,8 @@ impl<'m> Solver<'m> {
                 if d.length_squared() > (NEAR_FIELD * size_p.max(e.area.sqrt())).powi(2) {
                     return None;
                 }
-                let factors: Vec<f64> = sources
-                    .iter()
-                    .map(|&(c, n, corners)| {
-                        let to = c - e.centroid;
-                        if n.dot(to) >= 0.0 || e.normal.dot(to) <= 0.0 {
-                            return 0.0;
-                        }
-                        let poly = crate::analytic::clip_to_hemisphere(e.centroid, e.normal, &corners);
-                        if poly.len() < 3 {
-                            return 0.0;
-                        }
-                        let unoccluded = crate::analytic::point_to_polygon(e.centroid, e.normal, &poly);
-                        if unoccluded > 0.0 && vis.clear(e.centroid, e.normal, c, n) {
-                            unoccluded
-                        } else {
-                            0.0
-                        }
-                    })
-                    .collect();
+                let factors: Vec<f64> =
+                    sources.iter().map(|&(c, n, corners)| element_factor(vis, e, c, n, &corners)).collect();
                 Some((j, factors.iter().any(|&f| f > 0.0).then_some(factors)))
             })
             .collect();
@@ -905,11 +904,7 @@ impl<'m> Solver<'m> {
         for (&e, &b) in members.iter().zip(&self.weights) {
             let el = &mesh.elements[e as usize];
             if b > 0.0 {
-                let mut corners = mesh.faces[el.face as usize].v.map(|v| mesh.positions[v as usize]);
-                if el.side == crate::mesh::Side::Back {
-                    corners.swap(1, 2);
-                }
-                self.sources.push((el.centroid, el.normal, corners, b));
+                self.sources.push((el.centroid, el.normal, mesh.polygon(el), b));
             }
         }
         for j in 0..mesh.elements.len() {
@@ -923,12 +918,7 @@ impl<'m> Solver<'m> {
                 if eye_normal.dot(to) <= 0.0 || e.normal.dot(to) >= 0.0 {
                     continue;
                 }
-                let f = &mesh.faces[e.face as usize];
-                let mut poly_j = f.v.map(|v| mesh.positions[v as usize]);
-                if e.side == crate::mesh::Side::Back {
-                    poly_j.swap(1, 2);
-                }
-                let poly = crate::analytic::clip_to_hemisphere(eye, eye_normal, &poly_j);
+                let poly = crate::analytic::clip_to_hemisphere(eye, eye_normal, &mesh.polygon(e));
                 let unoccluded =
                     if poly.len() >= 3 { crate::analytic::point_to_polygon(eye, eye_normal, &poly) } else { 0.0 };
                 self.near[j] =
@@ -938,18 +928,7 @@ impl<'m> Solver<'m> {
             }
             let mut f = 0.0;
             for &(c, n, corners, b) in &self.sources {
-                let to = c - e.centroid;
-                if n.dot(to) >= 0.0 || e.normal.dot(to) <= 0.0 {
-                    continue;
-                }
-                let poly = crate::analytic::clip_to_hemisphere(e.centroid, e.normal, &corners);
-                if poly.len() < 3 {
-                    continue;
-                }
-                let unoccluded = crate::analytic::point_to_polygon(e.centroid, e.normal, &poly);
-                if unoccluded > 0.0 && vis.clear(e.centroid, e.normal, c, n) {
-                    f += b * unoccluded;
-                }
+                f += b * element_factor(vis, e, c, n, &corners);
             }
             self.near[j] = f * e.area / total;
             self.near_list.push(j as u32);

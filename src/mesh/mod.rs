@@ -176,6 +176,17 @@ impl MeshSettings {
 }
 
 impl Mesh {
+    /// The corners of element `e`'s face, wound so that their normal is the element's (the back
+    /// side's the other way round).
+    pub fn polygon(&self, e: &Element) -> [DVec3; 3] {
+        let p = self.faces[e.face as usize].v.map(|i| self.positions[i as usize]);
+        if e.side == Side::Back {
+            [p[0], p[2], p[1]]
+        } else {
+            p
+        }
+    }
+
     /// Builds the mesh of a scene to the element budget.
     pub fn build(scene: &Scene, settings: &MeshSettings) -> Mesh {
         let mut warnings = Vec::new();
