@@ -345,8 +345,6 @@ pub struct Solver<'m> {
     weights: Vec<f64>,
     near_grid: Option<NearGrid>,
     max_element_size: f64,
-    /// Per-shot scratch: the shooting patch's lit elements (centroid, normal, corners, radiosity).
-    sources: Vec<(DVec3, DVec3, [DVec3; 3], f64)>,
     energy: Energy,
     /// Over-relaxation factor in use.
     omega: f64,
@@ -422,7 +420,6 @@ impl<'m> Solver<'m> {
             weights: Vec::new(),
             near_grid: settings_hybrid.then(|| NearGrid::new(mesh)),
             max_element_size: mesh.elements.iter().map(|e| e.area.sqrt()).fold(0.0, f64::max),
-            sources: Vec::new(),
             energy: Energy { emitted, unshot: emitted, ..Energy::default() },
             landed_scalar: 0.0,
             shot_scalar: 0.0,
@@ -900,13 +897,16 @@ impl<'m> Solver<'m> {
         let patch = &mesh.patches[i];
         let size_p = patch.area.sqrt();
         let members = &mesh.patch_elements[patch.first as usize..(patch.first + patch.count) as usize];
-        self.sources.clear();
-        for (&e, &b) in members.iter().zip(&self.weights) {
-            let el = &mesh.elements[e as usize];
-            if b > 0.0 {
-                self.sources.push((el.centroid, el.normal, mesh.polygon(el), b));
-            }
-        }
+        // The shooter's lit elements: centroid, normal, polygon, radiosity.
+        let sources: Vec<(DVec3, DVec3, [DVec3; 3], f64)> = members
+            .iter()
+            .zip(&self.weights)
+            .filter(|&(_, &b)| b > 0.0)
+            .map(|(&e, &b)| {
+                let el = &mesh.elements[e as usize];
+                (el.centroid, el.normal, mesh.polygon(el), b)
+            })
+            .collect();
         for j in 0..mesh.elements.len() {
             let e = &mesh.elements[j];
             if e.patch as usize == i || mesh.buried.get(j).copied().unwrap_or(false) {
@@ -927,7 +927,7 @@ impl<'m> Solver<'m> {
                 continue;
             }
             let mut f = 0.0;
-            for &(c, n, corners, b) in &self.sources {
+            for &(c, n, corners, b) in &sources {
                 f += b * element_factor(vis, e, c, n, &corners);
             }
             self.near[j] = f * e.area / total;
