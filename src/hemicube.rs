@@ -16,7 +16,7 @@
 //! neighbours fall just below the tangent plane and are clipped rather than z-fighting.
 
 use crate::analytic::point_to_polygon;
-use crate::mesh::draw::{DrawList, LEAF};
+use crate::mesh::draw::{DrawList, NO_TREE};
 use crate::mesh::NO_ELEMENT;
 use crate::raster::{self, Classify, ClipVertex, FixedVertex, Plane, Polygon, Viewport};
 use glam::{DVec3, Vec3};
@@ -156,8 +156,8 @@ struct FaceBuffer {
     face: FaceKind,
     /// Index of the face in [`FACES`] (the vertex face code).
     code: u8,
-    /// A row slot (element, "nothing seen", "a non-radiating back seen"), or [`TREE`] | `2 k + side`
-    /// for a pixel of draw triangle `k` that holds a tree.
+    /// A row slot (element, "nothing seen", "a non-radiating back seen"), or [`TREE`] | `2 t + side`
+    /// for a pixel of draw tree `t`.
     item: Vec<u32>,
     /// Depth key `1/w`: larger is nearer; 0 is "infinitely far".
     depth: Vec<f32>,
@@ -315,24 +315,22 @@ impl FaceGroup {
         Ok(())
     }
 
-    /// Sums pixel weights into this group's row: a pixel of a tree is resolved to the face that
-    /// holds the point `(u, v)` it sees.
+    /// Sums pixel weights into this group's row: a pixel of a tree is resolved to the leaf that
+    /// holds the point it sees (from its homogeneous root coordinates, without a division).
     fn accumulate(&mut self, delta: &DeltaFormFactors, draw: &DrawList, occluder: usize) {
+        // Valid element ids are below the occluder slot, NO_ELEMENT (u32::MAX) above it.
+        let occluder = occluder as u32;
         for buf in &self.buffers {
             let w = delta.weights(buf.face);
             for (i, (&id, &dw)) in buf.item.iter().zip(w).enumerate() {
                 let slot = if id & TREE == 0 {
-                    id as usize
+                    id
                 } else {
-                    let k = ((id & !TREE) >> 1) as usize;
-                    let (uv, inv) = (buf.uv[i], 1.0 / buf.depth[i]);
-                    let face = draw.locate(k, uv[0] * inv, uv[1] * inv);
-                    match draw.elements[face as usize][(id & 1) as usize] {
-                        NO_ELEMENT => occluder,
-                        e => e as usize,
-                    }
+                    let tree = &draw.trees[((id & !TREE) >> 1) as usize];
+                    let [uw, vw] = buf.uv[i];
+                    tree.element(tree.leaf(uw, vw, buf.depth[i]), (id & 1) as usize).min(occluder)
                 };
-                self.row[slot] += dw;
+                self.row[slot as usize] += dw;
             }
         }
     }
@@ -436,10 +434,12 @@ impl Hemicube {
         self.items.extend(sides.iter().enumerate().map(|(k, &side)| match side {
             BACKGROUND => BACKGROUND,
             OCCLUDER => occluder,
-            _ if draw.is_tree(k) => TREE | (2 * k as u32 + side),
-            _ => match draw.elements[(draw.roots[k] & !LEAF) as usize][side as usize] {
-                NO_ELEMENT => occluder,
-                e => e,
+            _ => match draw.tree[k] {
+                NO_TREE => match draw.elements[draw.face[k] as usize][side as usize] {
+                    NO_ELEMENT => occluder,
+                    e => e,
+                },
+                t => TREE | (2 * t + side),
             },
         }));
         let shot = Shot {

@@ -304,8 +304,9 @@ pub struct Progress {
     pub elements: usize,
 }
 
-/// Watches a solve. Called after every shot with the solver in a consistent state.
-pub trait Observer {
+/// Watches a solve. Called after every shot with the solver in a consistent state, on the thread
+/// that runs the solve (a worker of the current rayon pool).
+pub trait Observer: Send {
     fn on_shot(&mut self, _solver: &Solver<'_>) {}
 }
 
@@ -517,7 +518,20 @@ impl<'m> Solver<'m> {
     }
 
     /// Runs until a stop condition. `observer` sees every shot.
+    ///
+    /// The shots run on a worker of the current rayon pool (the global one when called from outside
+    /// any): each hemicube splits its faces between two workers, and a split made from a worker
+    /// wakes one sleeping thread per shot, where one made from outside the pool queues the job and
+    /// blocks the caller (three thread switches per shot).
     pub fn run(&mut self, cancel: &CancelToken, observer: &mut dyn Observer) -> StopReason {
+        if rayon::current_thread_index().is_some() {
+            self.run_shots(cancel, observer)
+        } else {
+            rayon::scope(|_| self.run_shots(cancel, observer))
+        }
+    }
+
+    fn run_shots(&mut self, cancel: &CancelToken, observer: &mut dyn Observer) -> StopReason {
         let start = Instant::now() - self.elapsed;
         let deadline = self.settings.time_limit.map(|t| start + t);
         let past_deadline = || deadline.is_some_and(|d| Instant::now() >= d);

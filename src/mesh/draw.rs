@@ -8,6 +8,11 @@
 //! line tests in the root's own coordinates `(u, v)` (`p = a + u (b − a) + v (c − a)`), where every
 //! split line is exact: bisection midpoints are averages of dyadic coordinates.
 //!
+//! Each drawn tree is kept as a complete binary tree of height [`MAX_TREE_HEIGHT`] in implicit
+//! (heap) order, shorter branches padded with lines every point passes: finding a point's leaf is
+//! then a fixed number of steps with no pointer chasing and no data-dependent branch, so the CPU
+//! overlaps the lookups of neighbouring pixels.
+//!
 //! Triangles that are not part of a recorded tree (unrefined input, clustered patches, trees deeper
 //! than [`super::refine::LOST`] allows) are drawn one by one, as single leaves.
 
@@ -16,18 +21,55 @@ use super::{Face, NO_ELEMENT};
 use glam::DVec3;
 
 /// Tallest tree drawn as one triangle (up to 2⁴ = 16 faces, the default patch): taller trees are
-/// cut into subtrees, because every pixel a root wins pays one line test per level of its tree. Measured on the Cornell box, 600 shots: 1.05×
-/// the flat list's wall time at 13 440 elements, 0.68× at 53 760 (`hemirad render --elements N`).
+/// cut into subtrees, because every pixel a root wins pays one line test per level of its tree.
 pub const MAX_TREE_HEIGHT: u8 = 4;
 
-/// Flag of a node reference that is a leaf: the low bits are a face index.
-pub const LEAF: u32 = 1 << 31;
+/// Internal nodes of a complete tree of [`MAX_TREE_HEIGHT`] (the 16th line is unused padding, so
+/// that indices masked to 4 bits need no bounds check).
+const HEAP_LINES: usize = 1 << MAX_TREE_HEIGHT;
+const HEAP_LEAVES: usize = 1 << MAX_TREE_HEIGHT;
 
-/// A split of a tree node: points with `line · (u, v, 1) ≥ 0` lie in `child[0]`.
+/// Flag of a node reference that is a leaf: the low bits are a face index.
+const LEAF: u32 = 1 << 31;
+
+/// A split of a tree node while the list is built: points with `line · (u, v, 1) ≥ 0` lie in
+/// `child[0]`.
 #[derive(Clone, Copy, Debug)]
-pub struct Split {
-    pub line: [f32; 3],
-    pub child: [u32; 2],
+struct Split {
+    line: [f32; 3],
+    child: [u32; 2],
+}
+
+/// One drawn tree as a complete binary tree in heap order: node `n`'s children are `2n + 1`
+/// (`line · (u, v, 1) ≥ 0`) and `2n + 2`; after [`MAX_TREE_HEIGHT`] steps node `n` is leaf
+/// `n − 15`.
+#[derive(Clone, Copy, Debug)]
+pub struct Tree {
+    lines: [[f32; 3]; HEAP_LINES],
+    /// Per leaf, its face's (front, back) elements ([`NO_ELEMENT`] for a side that does not radiate).
+    leaves: [[u32; 2]; HEAP_LEAVES],
+}
+
+impl Tree {
+    /// The leaf (0..16) holding the point whose homogeneous root coordinates are `(u w, v w, w)`,
+    /// `w > 0`: the sign of `line · (u, v, 1)` is that of `line · (uw, vw, w)`, so a
+    /// perspective-correct point needs no division.
+    #[inline(always)]
+    pub fn leaf(&self, uw: f32, vw: f32, w: f32) -> usize {
+        let mut n = 0usize;
+        for _ in 0..MAX_TREE_HEIGHT {
+            let l = self.lines[n & (HEAP_LINES - 1)];
+            let side = l[0] * uw + l[1] * vw + l[2] * w;
+            n = 2 * n + 1 + usize::from(side < 0.0);
+        }
+        (n - (HEAP_LINES - 1)) & (HEAP_LEAVES - 1)
+    }
+
+    /// The element seen on `side` (0 front, 1 back) of leaf `leaf`, or [`NO_ELEMENT`].
+    #[inline(always)]
+    pub fn element(&self, leaf: usize, side: usize) -> u32 {
+        self.leaves[leaf & (HEAP_LEAVES - 1)][side & 1]
+    }
 }
 
 /// The triangles the hemicube draws and how a point of each maps to an element.
@@ -39,12 +81,18 @@ pub struct DrawList {
     pub tris: Vec<[u32; 3]>,
     /// Per draw triangle, one face it holds (they are coplanar: its plane tells which side is seen).
     pub face: Vec<u32>,
-    /// Per draw triangle, its tree's root: a [`Split`] index, or [`LEAF`] | face.
-    pub roots: Vec<u32>,
-    pub nodes: Vec<Split>,
+    /// Per draw triangle, the index of its tree in `trees`, or [`NO_TREE`] when it is one face
+    /// (`face`).
+    pub tree: Vec<u32>,
+    pub trees: Vec<Tree>,
+    /// Per tree, the face of each leaf (padding repeats a face).
+    pub tree_faces: Vec<[u32; HEAP_LEAVES]>,
     /// Per face, its (front, back) elements ([`NO_ELEMENT`] for a side that does not radiate).
     pub elements: Vec<[u32; 2]>,
 }
+
+/// [`DrawList::tree`] of a draw triangle that is a single face.
+pub const NO_TREE: u32 = u32::MAX;
 
 impl DrawList {
     /// Every triangle drawn on its own, triangle `k` standing for element `ids[k]` (front side only).
@@ -53,34 +101,27 @@ impl DrawList {
             positions: Vec::new(),
             tris: tris.to_vec(),
             face: (0..tris.len() as u32).collect(),
-            roots: (0..tris.len() as u32).map(|k| LEAF | k).collect(),
-            nodes: Vec::new(),
+            tree: vec![NO_TREE; tris.len()],
+            trees: Vec::new(),
+            tree_faces: Vec::new(),
             elements: ids.iter().map(|&e| [e, NO_ELEMENT]).collect(),
         }
     }
 
-    /// Whether draw triangle `k` needs a point lookup (it holds more than one face).
-    #[inline(always)]
-    pub fn is_tree(&self, k: usize) -> bool {
-        self.roots[k] & LEAF == 0
-    }
-
-    /// The face of draw triangle `k`'s tree that holds the point `(u, v)` of its root.
-    #[inline(always)]
+    /// The face of draw triangle `k` that holds the point `(u, v)` of its root.
     pub fn locate(&self, k: usize, u: f32, v: f32) -> u32 {
-        let mut node = self.roots[k];
-        while node & LEAF == 0 {
-            let s = &self.nodes[node as usize];
-            let side = s.line[0] * u + s.line[1] * v + s.line[2];
-            node = s.child[usize::from(side < 0.0)];
+        match self.tree[k] {
+            NO_TREE => self.face[k],
+            t => self.tree_faces[t as usize][self.trees[t as usize].leaf(u, v, 1.0)],
         }
-        node & !LEAF
     }
 
     /// Builds the draw list of a mesh: one tree per refinement tag whose faces form a complete,
     /// consistent bisection tree, one leaf per face otherwise.
     pub(super) fn build(positions: &[DVec3], tris: &[Tri], faces: &[Face], max_height: u8) -> Self {
+        let max_height = max_height.min(MAX_TREE_HEIGHT);
         let mut list = DrawList { elements: faces.iter().map(|f| [f.front, f.back]).collect(), ..Default::default() };
+        let mut nodes: Vec<Split> = Vec::new();
         let mut by_tag: Vec<(u32, u32)> = tris.iter().enumerate().map(|(f, t)| (t.tag, f as u32)).collect();
         by_tag.sort_unstable();
         let mut remap = vec![u32::MAX; positions.len()];
@@ -96,37 +137,47 @@ impl DrawList {
         for group in by_tag.chunk_by(|a, b| a.0 == b.0) {
             let mut leaves: Vec<(u32, u8, u32)> =
                 group.iter().map(|&(_, f)| (tris[f as usize].path, tris[f as usize].depth, f)).collect();
-            let first = list.nodes.len();
+            let first = nodes.len();
             corners.resize(first, [0; 4]);
             height.resize(first, 0);
             let tree = if leaves.len() > 1 && leaves.iter().all(|l| l.1 != LOST) {
-                grow(&mut list.nodes, &mut corners, &mut height, tris, &mut leaves, 0)
+                grow(&mut nodes, &mut corners, &mut height, tris, &mut leaves, 0)
             } else {
                 None
             };
             match tree {
                 Some((root, v)) => {
                     let mut draw_roots = Vec::new();
-                    cut(&list.nodes, &corners, &height, root, v, max_height, &mut draw_roots);
+                    cut(&nodes, &corners, &height, root, v, max_height, &mut draw_roots);
                     for (node, v) in draw_roots {
-                        place(&mut list.nodes, &corners, node, v, [[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]]);
-                        let mut leaf = node;
-                        while leaf & LEAF == 0 {
-                            leaf = list.nodes[leaf as usize].child[0];
-                        }
                         let c = v.map(|v| vertex(&mut list, v));
                         list.tris.push(c);
-                        list.face.push(leaf & !LEAF);
-                        list.roots.push(node);
+                        if node & LEAF != 0 {
+                            list.face.push(node & !LEAF);
+                            list.tree.push(NO_TREE);
+                            continue;
+                        }
+                        place(&mut nodes, &corners, node, v, [[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]]);
+                        let mut tree =
+                            Tree { lines: [[0.0, 0.0, 1.0]; HEAP_LINES], leaves: [[NO_ELEMENT; 2]; HEAP_LEAVES] };
+                        let mut leaf_faces = [0u32; HEAP_LEAVES];
+                        fill_heap(&nodes, node, 0, 0, &mut tree.lines, &mut leaf_faces);
+                        for (slot, &f) in tree.leaves.iter_mut().zip(&leaf_faces) {
+                            *slot = list.elements[f as usize];
+                        }
+                        list.face.push(leaf_faces[0]);
+                        list.tree.push(list.trees.len() as u32);
+                        list.trees.push(tree);
+                        list.tree_faces.push(leaf_faces);
                     }
                 }
                 None => {
-                    list.nodes.truncate(first);
+                    nodes.truncate(first);
                     for &(_, f) in group {
                         let c = tris[f as usize].v.map(|v| vertex(&mut list, v));
                         list.tris.push(c);
                         list.face.push(f);
-                        list.roots.push(LEAF | f);
+                        list.tree.push(NO_TREE);
                     }
                 }
             }
@@ -194,6 +245,33 @@ fn cut(
     cut(nodes, corners, height, child[1], [m, b, c], max_height, out);
 }
 
+/// Writes the subtree at `node` into heap position `at` (depth `depth`) of a complete tree of
+/// [`MAX_TREE_HEIGHT`]: a leaf above the bottom takes the whole heap subtree below it, its lines
+/// `(0, 0, 1)` (every point with `w > 0` goes to the first child) and its leaves all this face.
+fn fill_heap(
+    nodes: &[Split],
+    node: u32,
+    at: usize,
+    depth: u8,
+    lines: &mut [[f32; 3]; HEAP_LINES],
+    faces: &mut [u32; HEAP_LEAVES],
+) {
+    if depth == MAX_TREE_HEIGHT {
+        faces[at + 1 - HEAP_LINES] = node & !LEAF;
+        return;
+    }
+    let children = if node & LEAF != 0 {
+        lines[at] = [0.0, 0.0, 1.0];
+        [node, node]
+    } else {
+        let s = &nodes[node as usize];
+        lines[at] = s.line;
+        s.child
+    };
+    fill_heap(nodes, children[0], 2 * at + 1, depth + 1, lines, faces);
+    fill_heap(nodes, children[1], 2 * at + 2, depth + 1, lines, faces);
+}
+
 /// Sets the split lines of the subtree at `node`, whose corners `verts` have root coordinates `uv`.
 fn place(nodes: &mut [Split], corners: &[[u32; 4]], node: u32, verts: [u32; 3], uv: [[f64; 2]; 3]) {
     if node & LEAF != 0 {
@@ -246,17 +324,25 @@ mod tests {
             // Root coordinates of a point: solve p0 + u e1 + v e2 = q in the triangle's plane.
             let (a, b, c) = (e1.dot(e1), e1.dot(e2), e2.dot(e2));
             let det = a * c - b * b;
-            let mut stack = vec![draw.roots[k]];
-            while let Some(n) = stack.pop() {
-                if n & LEAF == 0 {
-                    stack.extend(draw.nodes[n as usize].child);
-                    continue;
-                }
-                let f = (n & !LEAF) as usize;
+            let mut faces = match draw.tree[k] {
+                NO_TREE => vec![draw.face[k]],
+                t => draw.tree_faces[t as usize].to_vec(),
+            };
+            faces.dedup();
+            for f in faces {
+                let f = f as usize;
                 let q = mesh.faces[f].v.map(|v| mesh.positions[v as usize]).iter().sum::<DVec3>() / 3.0 - p[0];
                 let (d1, d2) = (q.dot(e1), q.dot(e2));
                 let (u, v) = ((c * d1 - b * d2) / det, (a * d2 - b * d1) / det);
                 assert_eq!(draw.locate(k, u as f32, v as f32), f as u32, "draw triangle {k}");
+                // The same point in homogeneous form, at any positive weight.
+                if draw.tree[k] != NO_TREE {
+                    let tree = &draw.trees[draw.tree[k] as usize];
+                    let w = 0.37f32;
+                    let leaf = tree.leaf(u as f32 * w, v as f32 * w, w);
+                    assert_eq!(draw.tree_faces[draw.tree[k] as usize][leaf], f as u32);
+                    assert_eq!(tree.element(leaf, 0), mesh.faces[f].front);
+                }
                 assert!(!seen[f], "face {f} in two trees");
                 seen[f] = true;
             }
@@ -270,6 +356,6 @@ mod tests {
         let scene = cornell();
         let mesh = Mesh::build(&scene, &MeshSettings { max_elements: 2000, elements_per_patch: 1 });
         assert_eq!(mesh.draw.tris.len(), mesh.faces.len());
-        assert!(mesh.draw.nodes.is_empty());
+        assert!(mesh.draw.trees.is_empty());
     }
 }
