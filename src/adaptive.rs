@@ -107,6 +107,7 @@ pub fn build(
         max_elements: ((budget as f64 * adapt.initial_fraction) as usize).max(1),
         // Keep shooting patches the size they would have on the full uniform mesh.
         elements_per_patch: ((mesh.elements_per_patch as f64 * adapt.initial_fraction).round() as usize).max(1),
+        contacts: mesh.contacts,
     };
     let mut current = Mesh::build(scene, &start);
     let mut stats = AdaptiveStats { initial_elements: current.elements.len(), ..AdaptiveStats::default() };

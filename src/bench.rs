@@ -251,8 +251,10 @@ pub const CHECKPOINTS: [f64; 5] = [1e-1, 3e-2, 1e-2, 3e-3, 1e-3];
 /// Meshes and solves one case, recording checkpoints at [`CHECKPOINTS`] down to the threshold.
 pub fn run(case: &Case, scene: &Scene) -> Run {
     let t = Instant::now();
-    let mesh =
-        Mesh::build(scene, &MeshSettings { max_elements: case.elements, elements_per_patch: case.patch_elements });
+    let mesh = Mesh::build(
+        scene,
+        &MeshSettings { elements_per_patch: case.patch_elements, ..MeshSettings::new(case.elements) },
+    );
     let mesh_seconds = t.elapsed().as_secs_f64();
     let settings = SolverSettings {
         hemicube: case.hemicube,

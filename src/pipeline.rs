@@ -226,7 +226,8 @@ pub fn prepare(
         });
     }
     let t = Instant::now();
-    let mesh_settings = MeshSettings { max_elements: settings.elements, elements_per_patch: settings.patch_elements };
+    let mesh_settings =
+        MeshSettings { elements_per_patch: settings.patch_elements, ..MeshSettings::new(settings.elements) };
     let mesh = if settings.adaptive {
         crate::adaptive::build(
             &scene,

@@ -648,6 +648,12 @@ impl<'m> Solver<'m> {
         self.unshot[i] -= shot;
         let mut reflected = Rgb::ZERO;
         for &(j, f) in &self.row {
+            // A buried element (under a block, inside a solid) is seen by a hemicube only along its
+            // rim, to rounding: what lands there is absorbed, so it never gains (or, from a
+            // negative overshooting shot, loses) light it cannot show or pass on.
+            if mesh.buried.get(j as usize).copied().unwrap_or(false) {
+                continue;
+            }
             let recv = &mesh.elements[j as usize];
             let gained = recv.reflectance * shot * f;
             self.radiosity[j as usize] += gained / recv.area;

@@ -354,7 +354,7 @@ mod tests {
     #[test]
     fn element_shooting_draws_every_face() {
         let scene = cornell();
-        let mesh = Mesh::build(&scene, &MeshSettings { max_elements: 2000, elements_per_patch: 1 });
+        let mesh = Mesh::build(&scene, &MeshSettings { elements_per_patch: 1, ..MeshSettings::new(2000) });
         assert_eq!(mesh.draw.tris.len(), mesh.faces.len());
         assert!(mesh.draw.trees.is_empty());
     }

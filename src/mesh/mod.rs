@@ -12,6 +12,7 @@
 //! within a smoothing group (same surface and side, normals within [`CREASE_ANGLE_DEG`], and the
 //! file's own normals agreeing), so light never bleeds across creases or between materials.
 
+pub mod contact;
 pub mod draw;
 pub mod refine;
 
@@ -119,6 +120,8 @@ pub struct MeshStats {
     /// Target edge length of the uniform refinement, metres (infinite if nothing was refined).
     pub target_edge: f64,
     pub refine: RefineStats,
+    /// Input triangles cut where surfaces meet ([`contact`]).
+    pub contact: contact::ContactStats,
 }
 
 /// The refined mesh the solver works on.
@@ -162,6 +165,12 @@ pub struct MeshSettings {
     pub max_elements: usize,
     /// Elements per shooting patch (1: every element shoots; 4: patches twice the element size).
     pub elements_per_patch: usize,
+    /// Cut the input where surfaces meet before refining ([`contact`]). On the Cornell box
+    /// (`hemirad render --width 256 --height 256`, image error off the light against the
+    /// path-traced reference) at the default budget of 16 000 it lowers the error from 2.07 %
+    /// (13 440 elements, seed 0; 2.10–2.16 % for seeds 1–3) to 1.91 % (14 266 elements; 1.91–1.94 %
+    /// for seeds 0–2); at `--elements 30000` from 1.59 % (29 952) to 1.46 % (29 528).
+    pub contacts: bool,
 }
 
 /// Default elements per shooting patch: 16 (patch edges four times the element edges). On the
@@ -171,7 +180,7 @@ pub const DEFAULT_ELEMENTS_PER_PATCH: usize = 16;
 
 impl MeshSettings {
     pub fn new(max_elements: usize) -> Self {
-        MeshSettings { max_elements, elements_per_patch: DEFAULT_ELEMENTS_PER_PATCH }
+        MeshSettings { max_elements, elements_per_patch: DEFAULT_ELEMENTS_PER_PATCH, contacts: true }
     }
 }
 
@@ -217,6 +226,24 @@ impl Mesh {
             cluster_tags(&mut tris, &positions, settings.elements_per_patch);
             (positions, tris, f64::INFINITY, RefineStats::default())
         } else {
+            // Element edges on every contact line first, unless that alone would fill the budget.
+            let mut cut_positions = positions.clone();
+            // The triangulation crate asserts its own invariants; should one fail on some
+            // degenerate input, that input is meshed uncut rather than failing.
+            let cut = settings.contacts.then(|| {
+                std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+                    contact::conform(&mut cut_positions, &tris, extent, settings.max_elements)
+                }))
+                .ok()
+                .flatten()
+            });
+            let (positions, tris) = match cut.flatten() {
+                Some((cut, c)) if cut.iter().map(side_count).sum::<usize>() < settings.max_elements => {
+                    stats.contact = c;
+                    (cut_positions, cut)
+                }
+                _ => (positions, tris),
+            };
             // Each bisection halves an area: k elements per patch means patch edges √k times longer.
             let scale = (settings.elements_per_patch.max(1) as f64).sqrt();
             refine::to_budget(positions, tris, settings.max_elements, scale, &|t| side_count(t))
@@ -680,5 +707,52 @@ mod tests {
         assert_eq!(groups_at(DVec3::ZERO), 4);
         // A corner inside one plane: one group per side.
         assert_eq!(groups_at(DVec3::new(0.0, 1.0, 0.0)), 2);
+    }
+
+    /// The Cornell floor is cut along both blocks' footprints: the floor elements the blocks bury
+    /// cover exactly the footprints, and none is half under a block.
+    #[test]
+    fn the_cornell_floor_is_meshed_to_the_blocks() {
+        let scene = crate::scene::load_slice(
+            crate::DEFAULT_SCENE,
+            &crate::scene::NoExternal,
+            "cornell.gltf",
+            &crate::scene::ImportLimits::default(),
+        )
+        .expect("the built-in scene loads");
+        let named = |n: &str| {
+            scene.surfaces.iter().position(|s| s.source.node.as_ref().is_some_and(|x| x.to_string().contains(n)))
+        };
+        let floor = named("floor").expect("a floor") as u32;
+        // Footprint area of each block: its vertices at floor height, in angular order.
+        let mut footprint = 0.0;
+        for name in ["short_block", "tall_block"] {
+            let s = &scene.surfaces[named(name).expect("a block")];
+            let mut base: Vec<DVec3> = s.positions.iter().filter(|p| p.y.abs() < 1e-6).map(|p| p.as_dvec3()).collect();
+            base.sort_by(|a, b| a.to_array().partial_cmp(&b.to_array()).unwrap_or(std::cmp::Ordering::Equal));
+            base.dedup();
+            assert_eq!(base.len(), 4, "{name}");
+            let c = base.iter().sum::<DVec3>() / 4.0;
+            base.sort_by(|a, b| (a.z - c.z).atan2(a.x - c.x).total_cmp(&(b.z - c.z).atan2(b.x - c.x)));
+            let shoelace: f64 = (0..4).map(|i| base[i].x * base[(i + 1) % 4].z - base[(i + 1) % 4].x * base[i].z).sum();
+            footprint += 0.5 * shoelace.abs();
+        }
+        for contacts in [true, false] {
+            let mesh = Mesh::build(&scene, &MeshSettings { contacts, ..MeshSettings::new(16_000) });
+            let buried: f64 = mesh
+                .elements
+                .iter()
+                .enumerate()
+                .filter(|(e, el)| el.surface == floor && mesh.buried[*e])
+                .map(|(_, el)| el.area)
+                .sum();
+            if contacts {
+                assert!(mesh.stats.contact.cut >= 2, "{:?}", mesh.stats.contact);
+                assert!((buried - footprint).abs() < 1e-9 * footprint, "buried {buried} m², footprints {footprint} m²");
+            } else {
+                // Without the cut, elements straddle the footprint edges and only whole ones are buried.
+                assert!(buried < footprint * 0.99, "buried {buried} m², footprints {footprint} m²");
+            }
+        }
     }
 }

@@ -150,7 +150,7 @@ fn overshooting_needs_fewer_shots_in_a_bright_room() {
     // more than the unshot power (and taking the excess back later) converges in far fewer shots.
     let rho = 0.95;
     let s = closed_box(rho, 1.0);
-    let mesh = Mesh::build(&s, &MeshSettings { max_elements: 384, elements_per_patch: 1 });
+    let mesh = Mesh::build(&s, &MeshSettings { elements_per_patch: 1, ..MeshSettings::new(384) });
     let run = |overshoot| {
         let settings = SolverSettings { hemicube: 32, threshold: 1e-2, overshoot, ..SolverSettings::default() };
         let mut solver = Solver::new(&mesh, settings);
