@@ -265,6 +265,7 @@ pub fn run(case: &Case, scene: &Scene) -> Run {
         seed: 0,
         form_factors: case.form_factors,
         overshoot: case.overshoot,
+        weak_shot: crate::solver::DEFAULT_WEAK_SHOT,
     };
     let mut solver = Solver::new(&mesh, settings);
     let marks: Vec<f64> = CHECKPOINTS.iter().copied().filter(|&m| m > case.threshold * (1.0 + 1e-9)).collect();

@@ -169,6 +169,8 @@ struct FaceBuffer {
 #[derive(Clone, Debug)]
 struct FaceGroup {
     buffers: Vec<FaceBuffer>,
+    /// The same faces at half the resolution (see [`Hemicube::render`]'s `coarse`).
+    coarse: Vec<FaceBuffer>,
     /// Σ ΔF per element for this group's faces, then one slot for "nothing seen" and one for
     /// "a non-radiating back seen" (so the per-pixel sum needs no branch); zeroed by `drain`.
     row: Vec<f64>,
@@ -344,6 +346,9 @@ pub struct Hemicube {
     pub delta: DeltaFormFactors,
     /// Σ of all pixel weights (1 to rounding).
     total: f64,
+    /// The weights at half the resolution, and their sum.
+    coarse: DeltaFormFactors,
+    coarse_total: f64,
     groups: [FaceGroup; 2],
     /// Per-shot scratch: each vertex's face code and projection, each draw triangle's item.
     vertex_face: Vec<u8>,
@@ -352,12 +357,13 @@ pub struct Hemicube {
 }
 
 impl Hemicube {
-    /// A hemicube of `resolution` for scenes of up to `elements` element ids.
+    /// A hemicube of `resolution` for scenes of up to `elements` element ids (with a second set of
+    /// buffers at half the resolution, for [`Hemicube::render`]'s `coarse` shots).
     pub fn new(resolution: usize, elements: usize) -> Self {
         let delta = DeltaFormFactors::new(resolution);
-        let r = delta.resolution;
-        let group = |faces: &[usize]| FaceGroup {
-            buffers: faces
+        let coarse = DeltaFormFactors::new((resolution / 4 * 2).max(2));
+        let buffers = |r: usize, faces: &[usize]| -> Vec<FaceBuffer> {
+            faces
                 .iter()
                 .map(|&i| {
                     let f = FACES[i];
@@ -370,13 +376,19 @@ impl Hemicube {
                         uv: vec![[0.0; 2]; n],
                     }
                 })
-                .collect(),
+                .collect()
+        };
+        let group = |faces: &[usize]| FaceGroup {
+            buffers: buffers(delta.resolution, faces),
+            coarse: buffers(coarse.resolution, faces),
             row: vec![0.0; elements + 2],
         };
         Hemicube {
             total: delta.total(),
-            delta,
+            coarse_total: coarse.total(),
             groups: [group(&[0, 1]), group(&[2, 3, 4])],
+            delta,
+            coarse,
             vertex_face: Vec::new(),
             vertex_screen: Vec::new(),
             items: Vec::new(),
@@ -391,8 +403,36 @@ impl Hemicube {
     /// `local` holds the draw list's vertices in the shooter's frame (eye at the origin, normal +z);
     /// draw triangle `k` shows side `sides[k]` (0 front, 1 back), or is an [`OCCLUDER`], or is skipped
     /// ([`BACKGROUND`]). Geometry closer than `near` along a face's axis is clipped. `interrupted` is
-    /// polled every few thousand triangles; on interruption the row is left empty.
+    /// polled every few thousand triangles; on interruption the row is left empty. `coarse` renders
+    /// at half the resolution (a quarter of the pixels), with that resolution's exact weights.
     pub fn render(
+        &mut self,
+        local: &[Vec3],
+        draw: &DrawList,
+        sides: &[u32],
+        near: f32,
+        coarse: bool,
+        interrupted: &(dyn Fn() -> bool + Sync),
+    ) -> Result<Coverage, Interrupted> {
+        if coarse {
+            self.swap_resolution();
+        }
+        let result = self.render_at(local, draw, sides, near, interrupted);
+        if coarse {
+            self.swap_resolution();
+        }
+        result
+    }
+
+    fn swap_resolution(&mut self) {
+        std::mem::swap(&mut self.delta, &mut self.coarse);
+        std::mem::swap(&mut self.total, &mut self.coarse_total);
+        for g in &mut self.groups {
+            std::mem::swap(&mut g.buffers, &mut g.coarse);
+        }
+    }
+
+    fn render_at(
         &mut self,
         local: &[Vec3],
         draw: &DrawList,
@@ -543,9 +583,11 @@ mod tests {
             tris.push([q[0], q[2], q[3]]);
         }
         let ids: Vec<u32> = (0..tris.len() as u32).collect();
-        for r in [8, 50, 128] {
+        for (r, coarse) in [(8, false), (50, false), (128, false), (128, true), (4, true)] {
             let mut h = Hemicube::new(r, tris.len());
-            let cov = h.render(&c, &DrawList::flat(&tris, &ids), &vec![0; tris.len()], 1e-4, &|| false).unwrap();
+            let cov =
+                h.render(&c, &DrawList::flat(&tris, &ids), &vec![0; tris.len()], 1e-4, coarse, &|| false).unwrap();
+            assert_eq!(h.resolution(), r, "the full resolution is back after a coarse shot");
             let mut touched = Vec::new();
             h.drain(|j, _| touched.push(j));
             assert!(cov.escaped == 0.0, "R = {r}: {cov:?}");
@@ -563,13 +605,13 @@ mod tests {
         let verts = [Vec3::new(-5.0, -5.0, -0.1), Vec3::new(5.0, -5.0, -0.1), Vec3::new(0.0, 5.0, -2.0)];
         let mut h = Hemicube::new(16, 1);
         let one = DrawList::flat(&tris, &[0]);
-        let cov = h.render(&verts, &one, &[0], 1e-4, &|| false).unwrap();
+        let cov = h.render(&verts, &one, &[0], 1e-4, false, &|| false).unwrap();
         h.drain(|_, _| panic!("nothing is visible"));
         assert_eq!(cov.elements, 0.0);
         assert!((cov.escaped - 1.0).abs() < 1e-6);
         // Straddling the tangent plane: only the upper part counts, and it lands on side faces only.
         let verts = [Vec3::new(-5.0, 1.0, -1.0), Vec3::new(5.0, 1.0, -1.0), Vec3::new(0.0, 1.0, 1.0)];
-        h.render(&verts, &one, &[0], 1e-4, &|| false).unwrap();
+        h.render(&verts, &one, &[0], 1e-4, false, &|| false).unwrap();
         let mut f = [0.0; 1];
         h.drain(|j, v| f[j] += v);
         let exact = crate::analytic::point_to_polygon(
@@ -586,6 +628,6 @@ mod tests {
         let tris = vec![[0u32, 1, 2]; 10_000];
         let ids = vec![0u32; 10_000];
         let mut h = Hemicube::new(8, 1);
-        assert_eq!(h.render(&verts, &DrawList::flat(&tris, &ids), &ids, 1e-4, &|| true), Err(Interrupted));
+        assert_eq!(h.render(&verts, &DrawList::flat(&tris, &ids), &ids, 1e-4, false, &|| true), Err(Interrupted));
     }
 }

@@ -151,6 +151,7 @@ impl JobSettings {
             seed: self.seed,
             form_factors: self.form_factors,
             overshoot: self.overshoot,
+            ..SolverSettings::default()
         }
     }
 

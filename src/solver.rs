@@ -67,7 +67,20 @@ pub struct SolverSettings {
     pub overshoot: Option<f64>,
     /// How a shot's form factors are computed.
     pub form_factors: FormFactors,
+    /// A shot carrying less than this fraction of the emitted power renders its hemicube at half
+    /// the resolution (a quarter of the pixels); 0 never does. See [`DEFAULT_WEAK_SHOT`].
+    pub weak_shot: f64,
 }
+
+/// Default [`SolverSettings::weak_shot`]. Most shots of a solve carry little power: on the Cornell
+/// box at the defaults the first 575 of 2 591 shots carry more than 0.1 % of the emitted power,
+/// and all but 3 of the rest less. A weak shot's aliasing is as large per pixel but weighted by
+/// its small power, and the per-shot random rotation turns it into noise that averages over the
+/// many such shots. Measured there (three seeds each, `hemirad
+/// render --width 256 --height 256`, image error off the light against the path-traced reference):
+/// 1.91/1.94/1.91 % at full resolution for every shot and 1.91/1.94/1.91 % with this default,
+/// for 0.75× the wall time (paired runs, 5 each).
+pub const DEFAULT_WEAK_SHOT: f64 = 1e-3;
 
 /// Form factor methods (`--form-factors`).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -110,6 +123,7 @@ impl Default for SolverSettings {
             seed: 0,
             form_factors: FormFactors::Hybrid,
             overshoot: None,
+            weak_shot: DEFAULT_WEAK_SHOT,
         }
     }
 }
@@ -576,6 +590,7 @@ impl<'m> Solver<'m> {
         normal: DVec3,
         size: f64,
         turn: f64,
+        coarse: bool,
         interrupted: &(dyn Fn() -> bool + Sync),
     ) -> Result<Coverage, Interrupted> {
         let mesh = self.mesh;
@@ -599,7 +614,7 @@ impl<'m> Solver<'m> {
             };
         }
         let near = (NEAR_FRACTION * size) as f32;
-        self.hemicube.render(&self.local, &mesh.draw, &self.sides, near, interrupted)
+        self.hemicube.render(&self.local, &mesh.draw, &self.sides, near, coarse, interrupted)
     }
 
     /// The form factors `F_ij` from the centroid of element `i` to every element it sees (one
@@ -607,7 +622,7 @@ impl<'m> Solver<'m> {
     pub fn form_factors(&mut self, i: usize) -> (Vec<(usize, f64)>, Coverage) {
         let el = self.mesh.elements[i];
         // Never interrupted, so never an error.
-        let cov = self.compute_row(el.centroid, el.normal, el.area.sqrt(), 0.0, &|| false).unwrap_or_default();
+        let cov = self.compute_row(el.centroid, el.normal, el.area.sqrt(), 0.0, false, &|| false).unwrap_or_default();
         let mut out = Vec::new();
         self.hemicube.drain(|j, f| out.push((j, f)));
         out.sort_unstable_by_key(|e| e.0);
@@ -634,7 +649,10 @@ impl<'m> Solver<'m> {
                 }
                 Coverage::default()
             }
-            _ => self.compute_row(point, normal, patch.area.sqrt(), turn, interrupted)?,
+            _ => {
+                let coarse = (self.unshot[i] * self.omega).sum().abs() < self.settings.weak_shot * self.emitted_scalar;
+                self.compute_row(point, normal, patch.area.sqrt(), turn, coarse, interrupted)?
+            }
         };
         self.row.clear();
         let row = &mut self.row;

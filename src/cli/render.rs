@@ -6,7 +6,9 @@ use hemirad::output::{self, Exposure, Format, ToneMap};
 use hemirad::pipeline::{self, Caps, JobSettings, Timings, DEFAULT_ELEMENTS};
 use hemirad::report::{Report, ReportInput};
 use hemirad::scene::{self, ImportLimits, NoExternal, Scene};
-use hemirad::solver::{CancelToken, FormFactors, Observer, Solver, DEFAULT_HEMICUBE, DEFAULT_THRESHOLD};
+use hemirad::solver::{
+    CancelToken, FormFactors, Observer, Solver, SolverSettings, DEFAULT_HEMICUBE, DEFAULT_THRESHOLD,
+};
 use indicatif::{ProgressBar, ProgressStyle};
 use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
@@ -89,6 +91,10 @@ pub struct RenderArgs {
     /// Form factors: `hemicube` only, `hybrid` (exact near field), or `raycast` (exact everywhere).
     #[arg(long, value_enum, default_value_t = FormFactorArg::Hybrid)]
     form_factors: FormFactorArg,
+    /// Shots carrying less than this fraction of the emitted power render the hemicube at half
+    /// resolution (0: every shot at full resolution).
+    #[arg(long, default_value_t = hemirad::solver::DEFAULT_WEAK_SHOT)]
+    weak_shot: f64,
     /// Worker threads (default: all cores).
     #[arg(long)]
     threads: Option<usize>,
@@ -172,6 +178,9 @@ pub fn run(args: RenderArgs) -> Result<()> {
     };
     let caps = Caps::default();
     settings.validate(&caps).map_err(|e| anyhow::anyhow!("invalid setting {e}"))?;
+    if !(0.0..=1.0).contains(&args.weak_shot) {
+        bail!("--weak-shot must be a fraction in 0..=1");
+    }
 
     let outputs: Vec<(PathBuf, Format)> = {
         let paths = if args.outputs.is_empty() {
@@ -204,7 +213,7 @@ pub fn run(args: RenderArgs) -> Result<()> {
         }
     }
 
-    let mut solver = Solver::new(&prepared.mesh, settings.solver());
+    let mut solver = Solver::new(&prepared.mesh, SolverSettings { weak_shot: args.weak_shot, ..settings.solver() });
     let bar = ProgressBar::new(1000);
     if show {
         bar.set_style(

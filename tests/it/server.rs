@@ -658,7 +658,7 @@ fn hostile_and_broken_uploads_get_problems_while_a_job_carries_on() {
     let config = Config { workers: 1, max_body_bytes: 256 << 10, ..test_config() };
     let s = TestServer::start(config);
     // A job that keeps solving through all of this (cut short by its time limit).
-    let busy = submit_cornell(&s, "elements=8000&hemicube=64&threshold=1e-12&time_limit=3&width=16&height=12");
+    let busy = submit_cornell(&s, "elements=8000&hemicube=64&threshold=1e-100&time_limit=3&width=16&height=12");
     wait_state(&s, &busy, "running");
     let url = s.url(&format!("/v1/jobs?{SMALL}"));
     let shots_before = job(&s, &busy)["progress"]["shots"].as_u64().unwrap();
