@@ -31,7 +31,8 @@ fn default_settings_are_close_to_the_path_tracer() {
         all * 100.0,
         off_light * 100.0
     );
-    // Measured 1.68 % and 2.22 %; the bounds leave room for platform rounding only.
+    // Measured 1.68 % and 1.91 % (seeds 1 and 2: 1.94 %, 1.91 %); the bounds are the accuracy
+    // target and leave room for platform rounding only.
     assert!(all < 0.02, "all pixels: {all}");
-    assert!(off_light < 0.025, "pixels not seeing the light: {off_light}");
+    assert!(off_light < 0.02, "pixels not seeing the light: {off_light}");
 }
