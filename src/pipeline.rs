@@ -15,7 +15,7 @@ use std::time::{Duration, Instant};
 use thiserror::Error;
 
 /// Default element budget.
-pub const DEFAULT_ELEMENTS: usize = 16_000;
+pub const DEFAULT_ELEMENTS: usize = 20_000;
 /// Default image width when neither size is given, pixels.
 pub const DEFAULT_WIDTH: usize = 512;
 

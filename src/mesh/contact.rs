@@ -173,6 +173,11 @@ pub fn conform(
             continue;
         }
         let group = match region[k] {
+            // Most triangles: untouched by any cut, with no shared point on their edges.
+            NO_REGION if (0..3).all(|i| edge_points.between(t.v[i], t.v[(i + 1) % 3]).is_empty()) => {
+                out.push(*t);
+                continue;
+            }
             NO_REGION => vec![k],
             r => std::mem::take(&mut members[r as usize]),
         };

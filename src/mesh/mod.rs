@@ -167,9 +167,10 @@ pub struct MeshSettings {
     pub elements_per_patch: usize,
     /// Cut the input where surfaces meet before refining ([`contact`]). On the Cornell box
     /// (`hemirad render --width 256 --height 256`, image error off the light against the
-    /// path-traced reference) at the default budget of 16 000 it lowers the error from 2.07 %
+    /// path-traced reference) at a budget of 16 000 it lowers the error from 2.07 %
     /// (13 440 elements, seed 0; 2.10–2.16 % for seeds 1–3) to 1.91 % (14 266 elements; 1.91–1.94 %
-    /// for seeds 0–2); at `--elements 30000` from 1.59 % (29 952) to 1.46 % (29 528).
+    /// for seeds 0–2); at `--elements 30000` from 1.59 % (29 952) to 1.46 % (29 528). The default
+    /// budget of 20 000 gives 16 882 elements and 1.78–1.81 % (seeds 0–2).
     pub contacts: bool,
 }
 

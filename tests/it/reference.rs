@@ -31,8 +31,8 @@ fn default_settings_are_close_to_the_path_tracer() {
         all * 100.0,
         off_light * 100.0
     );
-    // Measured 1.68 % and 1.91 % (seeds 1 and 2: 1.94 %, 1.91 %); the bounds are the accuracy
-    // target and leave room for platform rounding only.
+    // Measured 1.68 % and 1.78 % (seeds 1 and 2: 1.81 %, 1.79 %); the bounds are the accuracy
+    // target.
     assert!(all < 0.02, "all pixels: {all}");
     assert!(off_light < 0.02, "pixels not seeing the light: {off_light}");
 }
