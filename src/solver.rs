@@ -73,13 +73,13 @@ pub struct SolverSettings {
 }
 
 /// Default [`SolverSettings::weak_shot`]. Most shots of a solve carry little power: on the Cornell
-/// box at the defaults the first 575 of 2 591 shots carry more than 0.1 % of the emitted power,
-/// and all but 3 of the rest less. A weak shot's aliasing is as large per pixel but weighted by
-/// its small power, and the per-shot random rotation turns it into noise that averages over the
-/// many such shots. Measured there (three seeds each, `hemirad
-/// render --width 256 --height 256`, image error off the light against the path-traced reference):
-/// 1.91/1.94/1.91 % at full resolution for every shot and 1.91/1.94/1.91 % with this default,
-/// for 0.75× the wall time (paired runs, 5 each).
+/// box (budget 16 000, 14 266 elements) the first 575 of 2 591 shots carry more than 0.1 % of the
+/// emitted power, and all but 3 of the rest less. A weak shot's aliasing is as large per pixel but
+/// weighted by its small power, and the per-shot random rotation turns it into noise that averages
+/// over the many such shots. Measured there (`hemirad render --width 256 --height 256`, image
+/// error off the light against the path-traced reference, seeds 0–2): 1.91/1.94/1.91 % with every
+/// shot at full resolution and 1.91/1.94/1.91 % with this default, for 0.75× the wall time
+/// (paired runs, 5 each).
 pub const DEFAULT_WEAK_SHOT: f64 = 1e-3;
 
 /// Form factor methods (`--form-factors`).
