@@ -185,11 +185,8 @@ pub fn conform(
             done[i] = true;
         }
         let boundary = region_boundary(tris, &group, &edge_points);
+        // A region holds a cut triangle; a lone triangle gets here for a shared point on its edges.
         let cut = group.iter().any(|&i| !segments[i].is_empty());
-        if !cut && boundary.iter().all(|chain| chain.len() == 2) {
-            out.push(*t);
-            continue;
-        }
         if cut {
             stats.cut += group.iter().filter(|&&i| !segments[i].is_empty()).count();
         } else {
