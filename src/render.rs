@@ -1,7 +1,8 @@
 //! Camera rendering of a solved mesh: linear radiance per pixel.
 //!
-//! Each element's radiosity is averaged to its corners within smoothing groups
-//! ([`Mesh::group_means`]) and interpolated across the element (Gouraud, perspective-correct). The
+//! Each element's radiosity is averaged to its corners within smoothing groups, and extrapolated to
+//! the groups' boundaries ([`Mesh::corner_values`]), then interpolated across the element (Gouraud,
+//! perspective-correct). The
 //! displayed quantity is radiance `L = B/π` (a Lambertian surface looks the same from every
 //! direction), so a pixel here is directly comparable with a path tracer's. Each pixel is the
 //! average over its square footprint, estimated from `s × s` samples (one per cell of a regular
@@ -76,7 +77,7 @@ pub fn sample_offsets(s: usize) -> Vec<(f32, f32)> {
 /// Renders `radiosity` (one value per element, W/m²) on `mesh` as seen by `camera`.
 pub fn render(mesh: &Mesh, radiosity: &[Rgb], camera: &Camera, settings: &RenderSettings) -> LinearImage {
     let (w, h, s) = (settings.width, settings.height, settings.supersample.max(1));
-    let corner = mesh.group_means(radiosity);
+    let corner = mesh.corner_values(radiosity);
     let radiance: Vec<[f32; 3]> = corner.iter().map(|b| (*b / PI).map(|c| c.min(MAX_RADIANCE)).to_f32()).collect();
 
     let view = View::new(camera, w as f64 / h as f64);

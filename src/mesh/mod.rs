@@ -337,6 +337,72 @@ impl Mesh {
         sum.iter().zip(&weight).map(|(&s, &w)| if w > 0.0 { s / w } else { Rgb::ZERO }).collect()
     }
 
+    /// Vertex display values for Gouraud shading: [`Mesh::group_means`] inside each smoothing group,
+    /// and on its boundary (a room's concave edges, a block's rim, a contact line) a value
+    /// extrapolated through the adjacent elements instead of their mean.
+    ///
+    /// A plain mean puts a boundary vertex at the value half an element inside the surface, so
+    /// wherever light falls off towards an edge (direct light → 0 where a wall meets the ceiling, the
+    /// darkening along a contact) the edge is shown too bright by the gradient times half an element
+    /// — most of a uniform mesh's image error sits within a few pixels of such edges. This is the
+    /// Cohen & Greenberg (1985) scheme in its triangle form: the linear function over element `e`
+    /// has mean `B_e` (the element value, W/m²) and matches the interior corner values, so
+    /// - one boundary corner `v`, interior corners `a`, `b`: `B_v = 3 B_e − B_a − B_b`;
+    /// - two boundary corners, interior corner `w`: both get `1.5 B_e − 0.5 B_w` (the value where the
+    ///   line from `w` through the centroid meets the opposite edge);
+    /// - no interior corner: `B_e`.
+    ///
+    /// A boundary vertex takes the area-weighted mean of its elements' estimates, clamped at zero per
+    /// channel (extrapolating noise must never show negative light). Along a straight edge the
+    /// midpoint estimates of the elements on either side of a vertex straddle it, so radiosity
+    /// linear over the surface comes out nearly exact there; at a surface's corner the estimate is
+    /// off by the gradient along the edge times half an element. Inside the group the values are
+    /// the plain means.
+    pub fn corner_values(&self, values: &[Rgb]) -> Vec<Rgb> {
+        let mean = self.group_means(values);
+        let live = |e: usize| !self.buried.get(e).copied().unwrap_or(false);
+        let groups = |e: usize| [0, 1, 2].map(|k| self.corner_group[3 * e + k]);
+        // An edge, as its two corner groups, seen by one element only lies on the group's boundary.
+        let mut edges: HashMap<(u32, u32), u32> = HashMap::new();
+        for e in (0..self.elements.len()).filter(|&e| live(e)) {
+            let g = groups(e);
+            for k in 0..3 {
+                let (a, b) = (g[k], g[(k + 1) % 3]);
+                *edges.entry((a.min(b), a.max(b))).or_insert(0) += 1;
+            }
+        }
+        let mut boundary = vec![false; self.group_count];
+        for (&(a, b), &n) in &edges {
+            if n == 1 {
+                boundary[a as usize] = true;
+                boundary[b as usize] = true;
+            }
+        }
+        let mut sum = vec![Rgb::ZERO; self.group_count];
+        let mut weight = vec![0.0f64; self.group_count];
+        for (e, el) in self.elements.iter().enumerate().filter(|&(e, _)| live(e)) {
+            let g = groups(e);
+            let on = g.map(|g| boundary[g as usize]);
+            let inner: Vec<Rgb> = (0..3).filter(|&k| !on[k]).map(|k| mean[g[k] as usize]).collect();
+            let estimate = match inner.as_slice() {
+                [a, b] => values[e] * 3.0 - *a - *b,
+                [w] => values[e] * 1.5 - *w * 0.5,
+                _ => values[e],
+            };
+            for k in (0..3).filter(|&k| on[k]) {
+                sum[g[k] as usize] += estimate * el.area;
+                weight[g[k] as usize] += el.area;
+            }
+        }
+        let mut out = mean;
+        for (g, v) in out.iter_mut().enumerate() {
+            if boundary[g] && weight[g] > 0.0 {
+                *v = (sum[g] / weight[g]).map(|c| c.max(0.0));
+            }
+        }
+        out
+    }
+
     /// Element of `face` on the side that faces point `p`, or [`NO_ELEMENT`].
     pub fn element_facing(&self, face: &Face, p: DVec3) -> u32 {
         if face.normal.dot(p) - face.offset > 0.0 {
@@ -645,6 +711,36 @@ mod tests {
             assert!(m.elements.len() * 3 >= budget.min(1000), "budget {budget} gave only {}", m.elements.len());
             assert!((m.element_area() - 1.0).abs() < 1e-12);
         }
+    }
+
+    /// Radiosity linear over the surface: element values are its centroid values (its means). The
+    /// boundary extrapolation must recover the edge values far better than plain means, which sit
+    /// half an element inside; nothing may come out negative.
+    #[test]
+    fn boundary_values_are_extrapolated() {
+        let m = Mesh::build(&quad_scene(false), &MeshSettings::new(400));
+        let f = |p: DVec3| Rgb::splat(1.0 + 3.0 * p.x + 0.5 * p.y);
+        let values: Vec<Rgb> = m.elements.iter().map(|e| f(e.centroid)).collect();
+        let (mean, extrapolated) = (m.group_means(&values), m.corner_values(&values));
+        let (mut worst_mean, mut worst_extrapolated) = (0.0f64, 0.0f64);
+        for (e, el) in m.elements.iter().enumerate() {
+            for k in 0..3 {
+                let p = m.positions[m.faces[el.face as usize].v[k] as usize];
+                // The edges across the steep gradient, without the square's corners (where the
+                // midpoint estimates of the two edge elements do not straddle the vertex).
+                if (p.x > 1e-9 && p.x < 1.0 - 1e-9) || p.y < 1e-9 || p.y > 1.0 - 1e-9 {
+                    continue;
+                }
+                let g = m.corner_group[3 * e + k] as usize;
+                worst_mean = worst_mean.max((mean[g].r - f(p).r).abs());
+                worst_extrapolated = worst_extrapolated.max((extrapolated[g].r - f(p).r).abs());
+            }
+        }
+        assert!(worst_mean > 0.05, "{worst_mean}");
+        assert!(worst_extrapolated < 0.2 * worst_mean, "{worst_extrapolated} vs {worst_mean}");
+        // A steep fall to an edge cannot extrapolate below zero.
+        let steep: Vec<Rgb> = m.elements.iter().map(|e| Rgb::splat((e.centroid.x - 0.1).max(0.0) * 10.0)).collect();
+        assert!(m.corner_values(&steep).iter().all(|v| v.r >= 0.0 && v.is_finite()));
     }
 
     #[test]
