@@ -266,6 +266,7 @@ pub fn run(case: &Case, scene: &Scene) -> Run {
         form_factors: case.form_factors,
         overshoot: case.overshoot,
         weak_shot: crate::solver::DEFAULT_WEAK_SHOT,
+        ..SolverSettings::default()
     };
     let mut solver = Solver::new(&mesh, settings);
     let marks: Vec<f64> = CHECKPOINTS.iter().copied().filter(|&m| m > case.threshold * (1.0 + 1e-9)).collect();

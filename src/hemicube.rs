@@ -169,8 +169,12 @@ struct FaceBuffer {
 #[derive(Clone, Debug)]
 struct FaceGroup {
     buffers: Vec<FaceBuffer>,
-    /// The same faces at half the resolution (see [`Hemicube::render`]'s `coarse`).
+    /// The same faces at half the resolution (see [`Resolution::Half`]).
     coarse: Vec<FaceBuffer>,
+    /// The same faces at twice the resolution ([`Resolution::Double`]), made at the first such shot.
+    fine: Vec<FaceBuffer>,
+    /// Which of the five faces (indices into `FACES`).
+    faces: Vec<usize>,
     /// Σ ΔF per element for this group's faces, then one slot for "nothing seen" and one for
     /// "a non-radiating back seen" (so the per-pixel sum needs no branch); zeroed by `drain`.
     row: Vec<f64>,
@@ -338,6 +342,33 @@ impl FaceGroup {
     }
 }
 
+/// The pixel grid of one shot, relative to the hemicube's resolution R.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Resolution {
+    /// R/2: a quarter of the pixels, for shots carrying little power.
+    Half,
+    /// R.
+    Full,
+    /// 2R (four times the pixels), for the few shots that carry most of the light; R itself where
+    /// 2R would exceed [`MAX_DOUBLE`].
+    Double,
+}
+
+/// [`Resolution::Double`] is not used beyond this many pixels along the top face (2048² pixels
+/// would need 190 MiB of buffers).
+pub const MAX_DOUBLE: usize = 1024;
+
+fn face_buffers(r: usize, faces: &[usize]) -> Vec<FaceBuffer> {
+    faces
+        .iter()
+        .map(|&i| {
+            let f = FACES[i];
+            let n = if f.is_top() { r * r } else { r * r / 2 };
+            FaceBuffer { face: f, code: i as u8, item: vec![BACKGROUND; n], depth: vec![0.0; n], uv: vec![[0.0; 2]; n] }
+        })
+        .collect()
+}
+
 /// Reusable hemicube rasteriser: no allocation per shot. The five faces are rendered by two groups
 /// in parallel (top + one side, three sides: about half the work each); their rows are combined in a
 /// fixed order, so results do not depend on thread timing.
@@ -349,6 +380,8 @@ pub struct Hemicube {
     /// The weights at half the resolution, and their sum.
     coarse: DeltaFormFactors,
     coarse_total: f64,
+    /// The weights at twice the resolution and their sum, made at the first such shot.
+    fine: Option<(DeltaFormFactors, f64)>,
     groups: [FaceGroup; 2],
     /// Per-shot scratch: each vertex's face code and projection, each draw triangle's item.
     vertex_face: Vec<u8>,
@@ -362,30 +395,17 @@ impl Hemicube {
     pub fn new(resolution: usize, elements: usize) -> Self {
         let delta = DeltaFormFactors::new(resolution);
         let coarse = DeltaFormFactors::new((resolution / 4 * 2).max(2));
-        let buffers = |r: usize, faces: &[usize]| -> Vec<FaceBuffer> {
-            faces
-                .iter()
-                .map(|&i| {
-                    let f = FACES[i];
-                    let n = if f.is_top() { r * r } else { r * r / 2 };
-                    FaceBuffer {
-                        face: f,
-                        code: i as u8,
-                        item: vec![BACKGROUND; n],
-                        depth: vec![0.0; n],
-                        uv: vec![[0.0; 2]; n],
-                    }
-                })
-                .collect()
-        };
         let group = |faces: &[usize]| FaceGroup {
-            buffers: buffers(delta.resolution, faces),
-            coarse: buffers(coarse.resolution, faces),
+            buffers: face_buffers(delta.resolution, faces),
+            coarse: face_buffers(coarse.resolution, faces),
+            fine: Vec::new(),
+            faces: faces.to_vec(),
             row: vec![0.0; elements + 2],
         };
         Hemicube {
             total: delta.total(),
             coarse_total: coarse.total(),
+            fine: None,
             groups: [group(&[0, 1]), group(&[2, 3, 4])],
             delta,
             coarse,
@@ -403,32 +423,55 @@ impl Hemicube {
     /// `local` holds the draw list's vertices in the shooter's frame (eye at the origin, normal +z);
     /// draw triangle `k` shows side `sides[k]` (0 front, 1 back), or is an [`OCCLUDER`], or is skipped
     /// ([`BACKGROUND`]). Geometry closer than `near` along a face's axis is clipped. `interrupted` is
-    /// polled every few thousand triangles; on interruption the row is left empty. `coarse` renders
-    /// at half the resolution (a quarter of the pixels), with that resolution's exact weights.
+    /// polled every few thousand triangles; on interruption the row is left empty. `resolution`
+    /// picks the pixel grid, each with its own exact weights.
     pub fn render(
         &mut self,
         local: &[Vec3],
         draw: &DrawList,
         sides: &[u32],
         near: f32,
-        coarse: bool,
+        resolution: Resolution,
         interrupted: &(dyn Fn() -> bool + Sync),
     ) -> Result<Coverage, Interrupted> {
-        if coarse {
-            self.swap_resolution();
+        let resolution = match resolution {
+            Resolution::Double if 2 * self.delta.resolution > MAX_DOUBLE => Resolution::Full,
+            r => r,
+        };
+        if resolution == Resolution::Double && self.fine.is_none() {
+            let fine = DeltaFormFactors::new(2 * self.delta.resolution);
+            let total = fine.total();
+            for g in &mut self.groups {
+                g.fine = face_buffers(fine.resolution, &g.faces);
+            }
+            self.fine = Some((fine, total));
         }
+        self.swap_resolution(resolution);
         let result = self.render_at(local, draw, sides, near, interrupted);
-        if coarse {
-            self.swap_resolution();
-        }
+        self.swap_resolution(resolution);
         result
     }
 
-    fn swap_resolution(&mut self) {
-        std::mem::swap(&mut self.delta, &mut self.coarse);
-        std::mem::swap(&mut self.total, &mut self.coarse_total);
-        for g in &mut self.groups {
-            std::mem::swap(&mut g.buffers, &mut g.coarse);
+    /// Swaps the buffers and weights of `resolution` with the full ones (an involution).
+    fn swap_resolution(&mut self, resolution: Resolution) {
+        match resolution {
+            Resolution::Full => {}
+            Resolution::Half => {
+                std::mem::swap(&mut self.delta, &mut self.coarse);
+                std::mem::swap(&mut self.total, &mut self.coarse_total);
+                for g in &mut self.groups {
+                    std::mem::swap(&mut g.buffers, &mut g.coarse);
+                }
+            }
+            Resolution::Double => {
+                if let Some((delta, total)) = &mut self.fine {
+                    std::mem::swap(&mut self.delta, delta);
+                    std::mem::swap(&mut self.total, total);
+                    for g in &mut self.groups {
+                        std::mem::swap(&mut g.buffers, &mut g.fine);
+                    }
+                }
+            }
         }
     }
 
@@ -583,11 +626,18 @@ mod tests {
             tris.push([q[0], q[2], q[3]]);
         }
         let ids: Vec<u32> = (0..tris.len() as u32).collect();
-        for (r, coarse) in [(8, false), (50, false), (128, false), (128, true), (4, true)] {
+        for (r, level) in [
+            (8, Resolution::Full),
+            (50, Resolution::Full),
+            (128, Resolution::Full),
+            (128, Resolution::Half),
+            (4, Resolution::Half),
+            (8, Resolution::Double),
+            (64, Resolution::Double),
+        ] {
             let mut h = Hemicube::new(r, tris.len());
-            let cov =
-                h.render(&c, &DrawList::flat(&tris, &ids), &vec![0; tris.len()], 1e-4, coarse, &|| false).unwrap();
-            assert_eq!(h.resolution(), r, "the full resolution is back after a coarse shot");
+            let cov = h.render(&c, &DrawList::flat(&tris, &ids), &vec![0; tris.len()], 1e-4, level, &|| false).unwrap();
+            assert_eq!(h.resolution(), r, "the full resolution is back after a {level:?} shot");
             let mut touched = Vec::new();
             h.drain(|j, _| touched.push(j));
             assert!(cov.escaped == 0.0, "R = {r}: {cov:?}");
@@ -605,13 +655,13 @@ mod tests {
         let verts = [Vec3::new(-5.0, -5.0, -0.1), Vec3::new(5.0, -5.0, -0.1), Vec3::new(0.0, 5.0, -2.0)];
         let mut h = Hemicube::new(16, 1);
         let one = DrawList::flat(&tris, &[0]);
-        let cov = h.render(&verts, &one, &[0], 1e-4, false, &|| false).unwrap();
+        let cov = h.render(&verts, &one, &[0], 1e-4, Resolution::Full, &|| false).unwrap();
         h.drain(|_, _| panic!("nothing is visible"));
         assert_eq!(cov.elements, 0.0);
         assert!((cov.escaped - 1.0).abs() < 1e-6);
         // Straddling the tangent plane: only the upper part counts, and it lands on side faces only.
         let verts = [Vec3::new(-5.0, 1.0, -1.0), Vec3::new(5.0, 1.0, -1.0), Vec3::new(0.0, 1.0, 1.0)];
-        h.render(&verts, &one, &[0], 1e-4, false, &|| false).unwrap();
+        h.render(&verts, &one, &[0], 1e-4, Resolution::Full, &|| false).unwrap();
         let mut f = [0.0; 1];
         h.drain(|j, v| f[j] += v);
         let exact = crate::analytic::point_to_polygon(
@@ -628,6 +678,9 @@ mod tests {
         let tris = vec![[0u32, 1, 2]; 10_000];
         let ids = vec![0u32; 10_000];
         let mut h = Hemicube::new(8, 1);
-        assert_eq!(h.render(&verts, &DrawList::flat(&tris, &ids), &ids, 1e-4, false, &|| true), Err(Interrupted));
+        assert_eq!(
+            h.render(&verts, &DrawList::flat(&tris, &ids), &ids, 1e-4, Resolution::Full, &|| true),
+            Err(Interrupted)
+        );
     }
 }

@@ -23,7 +23,7 @@
 //! `H_amb = f U / A / (1 − f ρ̄)` instead of assuming a closed room.
 
 use crate::color::Rgb;
-use crate::hemicube::{Coverage, Hemicube, Interrupted, OCCLUDER};
+use crate::hemicube::{Coverage, Hemicube, Interrupted, Resolution, OCCLUDER};
 use crate::mesh::{Mesh, NO_ELEMENT};
 use crate::visibility::Visibility;
 use glam::{DVec3, Vec3};
@@ -70,6 +70,9 @@ pub struct SolverSettings {
     /// A shot carrying less than this fraction of the emitted power renders its hemicube at half
     /// the resolution (a quarter of the pixels); 0 never does. See [`DEFAULT_WEAK_SHOT`].
     pub weak_shot: f64,
+    /// A shot carrying more than this fraction of the emitted power renders its hemicube at twice
+    /// the resolution (four times the pixels); 0 never does. See [`DEFAULT_STRONG_SHOT`].
+    pub strong_shot: f64,
 }
 
 /// Default [`SolverSettings::weak_shot`]. Most shots of a solve carry little power: on the Cornell
@@ -81,6 +84,15 @@ pub struct SolverSettings {
 /// shot at full resolution and 1.91/1.94/1.91 % with this default, for 0.75× the wall time
 /// (paired runs, 5 each).
 pub const DEFAULT_WEAK_SHOT: f64 = 1e-3;
+
+/// Default [`SolverSettings::strong_shot`]. The few shots that carry most of the light (the
+/// emitters' and the first bounces') decide most of the picture, and their aliasing does not
+/// average out over many shots the way the weak shots' does: a receiver smaller than a pixel's
+/// footprint gets none or a whole pixel of the light's power. Rendering them at 2R costs four times
+/// the pixels for a few dozen shots (on the Cornell box at the defaults, 1.10× the solve time).
+/// Measured on the Cornell box (`hemirad render --width 256 --height 256`, image error off the light
+/// against the path-traced reference): see the README's accuracy section.
+pub const DEFAULT_STRONG_SHOT: f64 = 5e-3;
 
 /// Form factor methods (`--form-factors`).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -124,6 +136,7 @@ impl Default for SolverSettings {
             form_factors: FormFactors::Hybrid,
             overshoot: None,
             weak_shot: DEFAULT_WEAK_SHOT,
+            strong_shot: DEFAULT_STRONG_SHOT,
         }
     }
 }
@@ -590,7 +603,7 @@ impl<'m> Solver<'m> {
         normal: DVec3,
         size: f64,
         turn: f64,
-        coarse: bool,
+        resolution: Resolution,
         interrupted: &(dyn Fn() -> bool + Sync),
     ) -> Result<Coverage, Interrupted> {
         let mesh = self.mesh;
@@ -614,7 +627,7 @@ impl<'m> Solver<'m> {
             };
         }
         let near = (NEAR_FRACTION * size) as f32;
-        self.hemicube.render(&self.local, &mesh.draw, &self.sides, near, coarse, interrupted)
+        self.hemicube.render(&self.local, &mesh.draw, &self.sides, near, resolution, interrupted)
     }
 
     /// The form factors `F_ij` from the centroid of element `i` to every element it sees (one
@@ -622,7 +635,9 @@ impl<'m> Solver<'m> {
     pub fn form_factors(&mut self, i: usize) -> (Vec<(usize, f64)>, Coverage) {
         let el = self.mesh.elements[i];
         // Never interrupted, so never an error.
-        let cov = self.compute_row(el.centroid, el.normal, el.area.sqrt(), 0.0, false, &|| false).unwrap_or_default();
+        let cov = self
+            .compute_row(el.centroid, el.normal, el.area.sqrt(), 0.0, Resolution::Full, &|| false)
+            .unwrap_or_default();
         let mut out = Vec::new();
         self.hemicube.drain(|j, f| out.push((j, f)));
         out.sort_unstable_by_key(|e| e.0);
@@ -650,8 +665,15 @@ impl<'m> Solver<'m> {
                 Coverage::default()
             }
             _ => {
-                let coarse = (self.unshot[i] * self.omega).sum().abs() < self.settings.weak_shot * self.emitted_scalar;
-                self.compute_row(point, normal, patch.area.sqrt(), turn, coarse, interrupted)?
+                let power = (self.unshot[i] * self.omega).sum().abs();
+                let resolution = if power < self.settings.weak_shot * self.emitted_scalar {
+                    Resolution::Half
+                } else if self.settings.strong_shot > 0.0 && power > self.settings.strong_shot * self.emitted_scalar {
+                    Resolution::Double
+                } else {
+                    Resolution::Full
+                };
+                self.compute_row(point, normal, patch.area.sqrt(), turn, resolution, interrupted)?
             }
         };
         self.row.clear();

@@ -85,7 +85,7 @@ pub struct RenderArgs {
     /// Overshooting factor ω in 1..=1.9 (1: off); default from the scene's mean reflectance.
     #[arg(long)]
     overshoot: Option<f64>,
-    /// Start coarser and refine where the direct light changes sharply (within the same budget).
+    /// Start coarser and refine where the picture's error is largest (within the same budget).
     #[arg(long)]
     adaptive: bool,
     /// Form factors: `hemicube` only, `hybrid` (exact near field), or `raycast` (exact everywhere).
@@ -95,6 +95,10 @@ pub struct RenderArgs {
     /// resolution (0: every shot at full resolution).
     #[arg(long, default_value_t = hemirad::solver::DEFAULT_WEAK_SHOT)]
     weak_shot: f64,
+    /// Shots carrying more than this fraction of the emitted power render the hemicube at twice
+    /// the resolution (0: never).
+    #[arg(long, default_value_t = hemirad::solver::DEFAULT_STRONG_SHOT)]
+    strong_shot: f64,
     /// Worker threads (default: all cores).
     #[arg(long)]
     threads: Option<usize>,
@@ -181,6 +185,9 @@ pub fn run(args: RenderArgs) -> Result<()> {
     if !(0.0..=1.0).contains(&args.weak_shot) {
         bail!("--weak-shot must be a fraction in 0..=1");
     }
+    if !(0.0..=1.0).contains(&args.strong_shot) {
+        bail!("--strong-shot must be a fraction in 0..=1");
+    }
 
     let outputs: Vec<(PathBuf, Format)> = {
         let paths = if args.outputs.is_empty() {
@@ -213,7 +220,10 @@ pub fn run(args: RenderArgs) -> Result<()> {
         }
     }
 
-    let mut solver = Solver::new(&prepared.mesh, SolverSettings { weak_shot: args.weak_shot, ..settings.solver() });
+    let mut solver = Solver::new(
+        &prepared.mesh,
+        SolverSettings { weak_shot: args.weak_shot, strong_shot: args.strong_shot, ..settings.solver() },
+    );
     let bar = ProgressBar::new(1000);
     if show {
         bar.set_style(

@@ -13,7 +13,8 @@ use hemirad::solver::{Solver, SolverSettings};
 fn hemicube_point_to_square(r: usize, square: [Vec3; 4]) -> (f64, f64) {
     let mut h = Hemicube::new(r, 1);
     let tris = [[0u32, 1, 2], [0, 2, 3]];
-    h.render(&square, &DrawList::flat(&tris, &[0, 0]), &[0, 0], 1e-5, false, &|| false).unwrap();
+    h.render(&square, &DrawList::flat(&tris, &[0, 0]), &[0, 0], 1e-5, hemirad::hemicube::Resolution::Full, &|| false)
+        .unwrap();
     let mut f = [0.0];
     h.drain(|j, v| f[j] += v);
     let exact = point_to_polygon(DVec3::ZERO, DVec3::Z, &square.map(|v| v.as_dvec3()));
