@@ -1,32 +1,39 @@
-//! Adaptive meshing: fine elements only where light changes sharply.
+//! Adaptive meshing: fine elements only where the picture needs them.
 //!
-//! A uniform mesh wastes elements where light is flat and is too coarse at shadow edges and near
-//! lights (RADIOSITY.md §3, §8: "the mesh, not the hemicube, limits a well-built shooter"). Here the
-//! mesh starts at a fraction of the element budget; each round shoots the emitters only (the direct
-//! light, which carries the sharp features), then bisects the elements whose radiosity differs from
-//! an edge neighbour's by more than a contrast tolerance — Lightscape's "subdivision contrast" —
-//! biggest jumps first, within the budget. Bisection is conforming, so no T-vertex cracks or leaks
-//! appear in the picture. Only the direct pass is repeated per round (a few dozen hemicubes); the
-//! expensive indirect shooting happens once, on the final mesh.
+//! A uniform mesh wastes elements where light is flat and is too coarse at shadow edges, contacts
+//! and near lights (RADIOSITY.md §3, §8: "the mesh, not the hemicube, limits a well-built shooter").
+//! Here the mesh starts at a fraction of the element budget; each round solves it roughly (to
+//! [`AdaptiveSettings::round_threshold`] unshot: the direct light and the first bounces, which carry
+//! the sharp features), estimates per element the error of the Gouraud picture (see [`mark`]), and
+//! bisects the worst elements, within the budget. Bisection is conforming (Rivara), so no T-vertex
+//! cracks or leaks appear in the picture. The full solve runs once, on the final mesh.
+//!
+//! Measured on the Cornell box (`hemirad render --width 256 --height 256`, image error off the
+//! light against the path-traced reference): see the README's accuracy section.
 
+use crate::color::Rgb;
 use crate::mesh::{Mesh, MeshSettings};
 use crate::scene::Scene;
-use crate::solver::{Solver, SolverSettings};
+use crate::solver::{CancelToken, Quiet, Solver, SolverSettings};
 
 /// How to refine.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct AdaptiveSettings {
     /// Refinement rounds at most.
     pub rounds: usize,
-    /// Neighbours whose direct radiosity differs by more than this fraction of the larger are split.
-    pub contrast: f64,
     /// The first mesh gets this fraction of the element budget.
     pub initial_fraction: f64,
+    /// Each round marks at most this fraction of the elements (each mark adds one to two).
+    pub growth: f64,
+    /// Each round's rough solve stops at this fraction of the emitted power unshot.
+    pub round_threshold: f64,
+    /// Rounds stop once less than this fraction of the budget is left.
+    pub min_room: f64,
 }
 
 impl Default for AdaptiveSettings {
     fn default() -> Self {
-        AdaptiveSettings { rounds: 6, contrast: 0.2, initial_fraction: 0.25 }
+        AdaptiveSettings { rounds: 8, initial_fraction: 0.5, growth: 0.4, round_threshold: 0.2, min_room: 0.02 }
     }
 }
 
@@ -36,60 +43,50 @@ pub struct AdaptiveStats {
     pub rounds: usize,
     pub initial_elements: usize,
     pub final_elements: usize,
-    /// Emitter shots spent on direct-light passes.
-    pub direct_shots: u64,
+    /// Shots spent on the rounds' rough solves.
+    pub round_shots: u64,
 }
 
-/// Radiosity after shooting each emitting patch once (the direct light), on `mesh`.
-fn direct_light(mesh: &Mesh, settings: &SolverSettings, shots: &mut u64) -> Vec<crate::color::Rgb> {
-    let mut solver = Solver::new(mesh, settings.clone());
-    let emitters: Vec<usize> = (0..mesh.patches.len())
-        .filter(|&p| {
-            let first = mesh.patch_elements[mesh.patches[p].first as usize] as usize;
-            mesh.elements[first].emission.max_channel() > 0.0
-        })
-        .collect();
-    for p in emitters {
-        // Never interrupted: the closure always says no.
-        if solver.shoot(p, &|| false).is_ok() {
-            *shots += 1;
-        }
-    }
-    solver.radiosity().to_vec()
+/// Display radiosity (W/m², with the ambient term) after a solve of `mesh` to `threshold` unshot.
+fn rough_solution(mesh: &Mesh, settings: &SolverSettings, threshold: f64, shots: &mut u64) -> Vec<Rgb> {
+    let settings = SolverSettings {
+        threshold: threshold.max(settings.threshold),
+        max_shots: None,
+        time_limit: None,
+        ..settings.clone()
+    };
+    let mut solver = Solver::new(mesh, settings);
+    solver.run(&CancelToken::new(), &mut Quiet);
+    *shots += solver.progress().shots;
+    solver.display_radiosity()
 }
 
-/// Elements to split: both sides of every neighbour pair whose contrast exceeds the tolerance,
-/// strongest first, as many as `room` more elements allow.
-fn mark(mesh: &Mesh, b: &[crate::color::Rgb], contrast: f64, min_area: f64, room: usize) -> Vec<bool> {
-    let lum: Vec<f64> = mesh.elements.iter().zip(b).map(|(e, v)| (*v - e.emission).luminance().max(0.0)).collect();
-    let area: f64 = mesh.elements.iter().map(|e| e.area).sum();
-    let mean = mesh.elements.iter().zip(&lum).map(|(e, l)| e.area * l).sum::<f64>() / area.max(1e-300);
-    // Differences among the darkest elements do not show: ignore jumps below 2 % of the mean.
-    let floor = 0.02 * mean;
+/// The `take` elements with the largest estimated picture error, as flags.
+///
+/// The picture shades element `e` linearly between its corner values `c_k` ([`Mesh::corner_values`]),
+/// so it shows the mean `(c_0 + c_1 + c_2)/3` where the solve found `B_e`. Their difference is zero
+/// wherever radiosity is linear across the element (a smooth ramp needs no refinement) and large at
+/// shadow edges, contact darkening and the dark ring around a light, where one constant per element
+/// cannot follow; `|Δ|² A_e` (RGB, W²/m²) is the element's share of the picture's squared L2 error.
+/// Emitters (constant), buried elements (never seen) and elements already below `min_area` m² are
+/// left alone.
+fn mark(mesh: &Mesh, b: &[Rgb], min_area: f64, take: usize) -> Vec<bool> {
+    let corner = mesh.corner_values(b);
     let mut candidates: Vec<(f64, u32)> = Vec::new();
-    for (a, c) in mesh.edge_neighbours() {
-        let (ia, ic) = (a as usize, c as usize);
-        if mesh.buried.get(ia).copied().unwrap_or(false) || mesh.buried.get(ic).copied().unwrap_or(false) {
+    for (e, el) in mesh.elements.iter().enumerate() {
+        if mesh.buried.get(e).copied().unwrap_or(false) || el.emission.max_channel() > 0.0 || el.area <= min_area {
             continue;
         }
-        let (la, lc) = (lum[ia], lum[ic]);
-        let hi = la.max(lc);
-        if hi <= floor {
-            continue;
-        }
-        let k = (la - lc).abs() / hi;
-        if k > contrast {
-            for e in [a, c] {
-                if mesh.elements[e as usize].area > min_area {
-                    candidates.push((k * mesh.elements[e as usize].area, e));
-                }
-            }
+        let shown = (0..3).fold(Rgb::ZERO, |a, k| a + corner[mesh.corner_group[3 * e + k] as usize]) / 3.0;
+        let d = shown - b[e];
+        let err = (d.r * d.r + d.g * d.g + d.b * d.b) * el.area;
+        if err > 0.0 && err.is_finite() {
+            candidates.push((err, e as u32));
         }
     }
     candidates.sort_by(|x, y| y.0.total_cmp(&x.0).then(x.1.cmp(&y.1)));
     let mut marked = vec![false; mesh.elements.len()];
-    // Each split adds an element, and keeping the mesh conforming about as many again.
-    for (_, e) in candidates.into_iter().take(room / 2) {
+    for (_, e) in candidates.into_iter().take(take) {
         marked[e as usize] = true;
     }
     marked
@@ -114,18 +111,27 @@ pub fn build(
     let min_area = current.elements.iter().map(|e| e.area).fold(f64::INFINITY, f64::min) / 64.0;
     for _ in 0..adapt.rounds {
         let room = budget.saturating_sub(current.elements.len());
-        if room < 2 {
+        if room < 2 || (room as f64) < adapt.min_room * budget as f64 {
             break;
         }
-        let b = direct_light(&current, solver, &mut stats.direct_shots);
-        let marked = mark(&current, &b, adapt.contrast, min_area, room);
-        if !marked.iter().any(|&m| m) {
-            break;
+        let b = rough_solution(&current, solver, adapt.round_threshold, &mut stats.round_shots);
+        // A split adds an element, and keeping the mesh conforming up to about as many again: if
+        // the marks overshoot the budget, try half as many.
+        let mut take = ((current.elements.len() as f64 * adapt.growth) as usize).min(room / 2).max(1);
+        let mut next = None;
+        while take >= 1 {
+            let marked = mark(&current, &b, min_area, take);
+            if !marked.iter().any(|&m| m) {
+                break;
+            }
+            let refined = current.refined(&marked);
+            if refined.elements.len() <= budget {
+                next = Some(refined);
+                break;
+            }
+            take /= 2;
         }
-        let next = current.refined(&marked);
-        if next.elements.len() > budget {
-            break;
-        }
+        let Some(next) = next else { break };
         current = next;
         stats.rounds += 1;
     }
