@@ -193,5 +193,28 @@ mod tests {
         assert!(density(&band) > 1.4 * density(&rest), "{} vs {}", density(&band), density(&rest));
         let (lo, hi) = floor_extremes(&mesh);
         assert!(hi / lo >= 4.0, "the floor stayed uniform: {lo} … {hi}");
+        // Conforming: no vertex of a surface lies strictly inside an edge of the same surface (a
+        // T-vertex, where Gouraud shading would crack).
+        for (si, _) in s.surfaces.iter().enumerate() {
+            let faces: Vec<[u32; 3]> = mesh
+                .elements
+                .iter()
+                .filter(|e| e.surface as usize == si)
+                .map(|e| mesh.faces[e.face as usize].v)
+                .collect();
+            assert!(!faces.is_empty(), "surface {si} has no elements");
+            let used: std::collections::BTreeSet<u32> = faces.iter().flatten().copied().collect();
+            for f in &faces {
+                for k in 0..3 {
+                    let (a, b) = (mesh.positions[f[k] as usize], mesh.positions[f[(k + 1) % 3] as usize]);
+                    for &v in used.iter().filter(|v| !f.contains(v)) {
+                        let x = mesh.positions[v as usize];
+                        let t = (x - a).dot(b - a) / (b - a).length_squared();
+                        let off = (a + (b - a) * t).distance(x);
+                        assert!(!(t > 1e-9 && t < 1.0 - 1e-9 && off < 1e-9), "T-vertex {x} on edge {a} – {b}");
+                    }
+                }
+            }
+        }
     }
 }
