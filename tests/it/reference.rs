@@ -31,8 +31,9 @@ fn default_settings_are_close_to_the_path_tracer() {
         all * 100.0,
         off_light * 100.0
     );
-    // Measured 1.68 % and 1.78 % (seeds 1 and 2: 1.81 %, 1.79 %); the bounds are the accuracy
-    // target.
+    // Measured 1.68 % and 1.60 % (seeds 1 and 2: 1.64 %, 1.65 % off the light); the accuracy target
+    // is 2 %, and off the light the bound keeps what the boundary extrapolation and the strong
+    // shots won (1.78 % without them).
     assert!(all < 0.02, "all pixels: {all}");
-    assert!(off_light < 0.02, "pixels not seeing the light: {off_light}");
+    assert!(off_light < 0.017, "pixels not seeing the light: {off_light}");
 }
