@@ -33,7 +33,7 @@ pub struct AdaptiveSettings {
 
 impl Default for AdaptiveSettings {
     fn default() -> Self {
-        AdaptiveSettings { rounds: 8, initial_fraction: 0.5, growth: 0.4, round_threshold: 0.2, min_room: 0.02 }
+        AdaptiveSettings { rounds: 8, initial_fraction: 0.35, growth: 0.25, round_threshold: 0.2, min_room: 0.02 }
     }
 }
 
@@ -107,6 +107,8 @@ pub fn build(
         contacts: mesh.contacts,
     };
     let mut current = Mesh::build(scene, &start);
+    // Patches split as they grow, so they stay the size they started at (in elements).
+    let patch_cap = start.elements_per_patch;
     let mut stats = AdaptiveStats { initial_elements: current.elements.len(), ..AdaptiveStats::default() };
     let min_area = current.elements.iter().map(|e| e.area).fold(f64::INFINITY, f64::min) / 64.0;
     for _ in 0..adapt.rounds {
@@ -124,7 +126,7 @@ pub fn build(
             if !marked.iter().any(|&m| m) {
                 break;
             }
-            let refined = current.refined(&marked);
+            let refined = current.refined(&marked, patch_cap);
             if refined.elements.len() <= budget {
                 next = Some(refined);
                 break;
@@ -193,6 +195,10 @@ mod tests {
         assert!(density(&band) > 1.4 * density(&rest), "{} vs {}", density(&band), density(&rest));
         let (lo, hi) = floor_extremes(&mesh);
         assert!(hi / lo >= 4.0, "the floor stayed uniform: {lo} … {hi}");
+        // Patches split as they grow: none holds more elements than it started with.
+        let cap = (crate::mesh::DEFAULT_ELEMENTS_PER_PATCH as f64 * AdaptiveSettings::default().initial_fraction)
+            .round() as u32;
+        assert!(mesh.patches.iter().all(|p| p.count <= cap), "{:?}", mesh.patches.iter().map(|p| p.count).max());
         // Conforming: no vertex of a surface lies strictly inside an edge of the same surface (a
         // T-vertex, where Gouraud shading would crack).
         for (si, _) in s.surfaces.iter().enumerate() {

@@ -266,7 +266,9 @@ impl Mesh {
     /// A copy with every face that holds a marked element (one flag per element) bisected once,
     /// plus whatever splits conformity then requires — no T-vertices. Elements keep their surface
     /// and shooting patch.
-    pub fn refined(&self, marked: &[bool]) -> Mesh {
+    /// Shooting patches that grow past `patch_cap` elements per side are split
+    /// ([`refine::cap_tags`]).
+    pub fn refined(&self, marked: &[bool], patch_cap: usize) -> Mesh {
         let mut tris = self.tris.clone();
         for (e, el) in self.elements.iter().enumerate() {
             if marked.get(e).copied().unwrap_or(false) {
@@ -274,8 +276,9 @@ impl Mesh {
             }
         }
         let mut positions = self.positions.clone();
-        let (tris, passes) = refine::refine(&mut positions, &tris, &|t, _| t.split > 0, usize::MAX)
+        let (mut tris, passes) = refine::refine(&mut positions, &tris, &|t, _| t.split > 0, usize::MAX)
             .unwrap_or_else(|| (self.tris.clone(), 0));
+        refine::cap_tags(&mut tris, patch_cap);
         let mut stats = self.stats.clone();
         stats.refine.closure_passes = passes;
         let mut mesh = assemble(
@@ -318,9 +321,13 @@ impl Mesh {
         self.elements.iter().map(|e| e.area).sum()
     }
 
-    /// Vertex display values: the area-weighted mean of `values` (one per element) over each smoothing
-    /// group, indexed by group. Buried elements do not count: a vertex on the rim of a block's
-    /// footprint takes the value of the floor outside it.
+    /// Vertex display values: the mean of `values` (one per element) over each smoothing group,
+    /// indexed by group, each element weighted by the inverse distance from its centroid to the
+    /// vertex. On a uniform mesh that is close to the plain mean; on a graded one (adaptive
+    /// refinement) an area weight would let one big element, whose centroid is far away, outweigh
+    /// the small ones around the vertex: Cornell box, `--adaptive --elements 5600`, 1.99 → 1.79 % off
+    /// the light (seed 0), uniform 16 882 elements 1.597 → 1.596 %. Buried elements do not count: a
+    /// vertex on the rim of a block's footprint takes the value of the floor outside it.
     pub fn group_means(&self, values: &[Rgb]) -> Vec<Rgb> {
         let mut sum = vec![Rgb::ZERO; self.group_count];
         let mut weight = vec![0.0f64; self.group_count];
@@ -328,10 +335,12 @@ impl Mesh {
             if self.buried.get(e).copied().unwrap_or(false) {
                 continue;
             }
-            for k in 0..3 {
+            let corners = self.faces[el.face as usize].v.map(|v| self.positions[v as usize]);
+            for (k, corner) in corners.iter().enumerate() {
                 let g = self.corner_group[3 * e + k] as usize;
-                sum[g] += values[e] * el.area;
-                weight[g] += el.area;
+                let w = 1.0 / corner.distance(el.centroid).max(1e-300);
+                sum[g] += values[e] * w;
+                weight[g] += w;
             }
         }
         sum.iter().zip(&weight).map(|(&s, &w)| if w > 0.0 { s / w } else { Rgb::ZERO }).collect()

@@ -170,6 +170,43 @@ pub fn refine(
     Some((out, passes))
 }
 
+/// Splits every tag (shooting patch) holding more than `cap` triangles into the two subtrees below
+/// its root, again and again, so that no patch grows past `cap` under adaptive refinement: a patch
+/// shoots as one (one hemicube, one eye), and one that has grown across a shadow edge would shoot
+/// a hard-edged average of very different light. A tag whose triangles are not all below a split
+/// (depth 0, or too deep to record) is left whole; the draw list checks each tag's tree anyway.
+pub fn cap_tags(tris: &mut [Tri], cap: usize) {
+    let cap = cap.max(1);
+    loop {
+        let mut count: HashMap<u32, (usize, bool)> = HashMap::new();
+        for t in tris.iter() {
+            let c = count.entry(t.tag).or_insert((0, true));
+            c.0 += 1;
+            c.1 &= t.depth >= 1 && t.depth != LOST;
+        }
+        let mut next = tris.iter().map(|t| t.tag).max().map_or(0, |m| m + 1);
+        let mut fresh: HashMap<u32, u32> = HashMap::new();
+        for (&tag, &(n, splittable)) in &count {
+            if n > cap && splittable {
+                fresh.insert(tag, next);
+                next += 1;
+            }
+        }
+        if fresh.is_empty() {
+            return;
+        }
+        for t in tris.iter_mut() {
+            if let Some(&other) = fresh.get(&t.tag) {
+                if t.path & 1 == 1 {
+                    t.tag = other;
+                }
+                t.path >>= 1;
+                t.depth -= 1;
+            }
+        }
+    }
+}
+
 /// Uniform refinement: no edge longer than `h` (`None` past `limit` triangles).
 pub fn uniform(positions: &mut Vec<DVec3>, input: &[Tri], h: f64, limit: usize) -> Option<(Vec<Tri>, usize)> {
     let h2 = h * h;
@@ -350,6 +387,53 @@ mod tests {
         .unwrap();
         assert_conforming(&p, &out);
         assert!(out.len() > 10);
+    }
+
+    /// Capping splits a grown patch into whole subtrees of its bisection tree: no tag keeps more
+    /// than the cap, none is emptied, and each tag's triangles still agree on one root (their
+    /// recorded paths, read from the root, are unique and end at distinct leaves).
+    #[test]
+    fn capped_tags_are_subtrees() {
+        let (mut p, t) = quad();
+        // Two patches (the quad's halves), refined unevenly: deep at the origin.
+        let mut t = t;
+        t[1].tag = 1;
+        let (mut out, _) = refine(
+            &mut p,
+            &t,
+            &|t, p| t.v.iter().any(|&i| p[i as usize].length() < 1e-12) && longest_edge(t, p).1 > 1e-4,
+            usize::MAX,
+        )
+        .unwrap();
+        let before = out.len();
+        cap_tags(&mut out, 5);
+        assert_eq!(out.len(), before);
+        let mut by_tag: HashMap<u32, Vec<&Tri>> = HashMap::new();
+        for t in &out {
+            by_tag.entry(t.tag).or_default().push(t);
+        }
+        assert!(by_tag.len() >= before / 5, "{} tags for {before} triangles", by_tag.len());
+        for (tag, tris) in &by_tag {
+            assert!(tris.len() <= 5 || tris.iter().any(|t| t.depth == 0), "tag {tag}: {}", tris.len());
+            // Within a tag, no path is a prefix of another (a complete, consistent tree).
+            for a in tris {
+                for b in tris {
+                    if std::ptr::eq(*a, *b) {
+                        continue;
+                    }
+                    let d = a.depth.min(b.depth) as u32;
+                    let mask = if d >= 32 { u32::MAX } else { (1u32 << d) - 1 };
+                    assert!(
+                        a.path & mask != b.path & mask || a.depth == b.depth && a.path != b.path,
+                        "tag {tag}: paths {:b}/{} and {:b}/{} overlap",
+                        a.path,
+                        a.depth,
+                        b.path,
+                        b.depth
+                    );
+                }
+            }
+        }
     }
 
     proptest! {
