@@ -6,7 +6,9 @@
 //! [`AdaptiveSettings::round_threshold`] unshot: the direct light and the first bounces, which carry
 //! the sharp features), estimates per element the error of the Gouraud picture (see [`mark`]), and
 //! bisects the worst elements, within the budget. Bisection is conforming (Rivara), so no T-vertex
-//! cracks or leaks appear in the picture. The full solve runs once, on the final mesh.
+//! cracks or leaks appear in the picture; shooting patches that grow are split into the subtrees
+//! below their root, so they keep the size they started with. The full solve runs once, on the
+//! final mesh, best at [`ADAPTIVE_HEMICUBE`].
 //!
 //! Measured on the Cornell box (`hemirad render --width 256 --height 256`, image error off the
 //! light against the path-traced reference): see the README's accuracy section.
@@ -15,6 +17,13 @@ use crate::color::Rgb;
 use crate::mesh::{Mesh, MeshSettings};
 use crate::scene::Scene;
 use crate::solver::{CancelToken, Quiet, Solver, SolverSettings};
+
+/// Hemicube resolution `hemirad render --adaptive` uses unless told otherwise. Refinement makes
+/// elements down to a quarter of the area of the uniform mesh's at the same error, and a receiver
+/// smaller than a hemicube pixel's footprint gets none or a whole pixel of each shot: at R = 128
+/// the adaptive Cornell box stops improving at 1.63 % off the light (5 546 and 7 961 elements),
+/// at R = 256 it reaches 1.48 % with 4 902 (README, adaptive meshing).
+pub const ADAPTIVE_HEMICUBE: usize = 256;
 
 /// How to refine.
 #[derive(Clone, Copy, Debug, PartialEq)]

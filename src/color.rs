@@ -69,6 +69,11 @@ impl Rgb {
         Rgb::new(f(self.r), f(self.g), f(self.b))
     }
 
+    /// Channel-wise `f(self, other)`.
+    pub fn zip(self, o: Rgb, f: impl Fn(f64, f64) -> f64) -> Rgb {
+        Rgb::new(f(self.r, o.r), f(self.g, o.g), f(self.b, o.b))
+    }
+
     pub fn clamp(self, lo: f64, hi: f64) -> Rgb {
         self.map(|c| c.clamp(lo, hi))
     }

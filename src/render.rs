@@ -1,8 +1,8 @@
 //! Camera rendering of a solved mesh: linear radiance per pixel.
 //!
-//! Each element's radiosity is averaged to its corners within smoothing groups, and extrapolated to
-//! the groups' boundaries ([`Mesh::corner_values`]), then interpolated across the element (Gouraud,
-//! perspective-correct). The
+//! Each element's radiosity is reconstructed linearly (its value plus a least-squares gradient from
+//! its neighbours), evaluated and averaged at its corners within smoothing groups
+//! ([`Mesh::corner_values`]), then interpolated across the element (Gouraud, perspective-correct). The
 //! displayed quantity is radiance `L = B/π` (a Lambertian surface looks the same from every
 //! direction), so a pixel here is directly comparable with a path tracer's. Each pixel is the
 //! average over its square footprint, estimated from `s × s` samples (one per cell of a regular

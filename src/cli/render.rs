@@ -2,6 +2,7 @@
 
 use anyhow::{bail, Context, Result};
 use clap::{Args, ValueEnum};
+use hemirad::adaptive::ADAPTIVE_HEMICUBE;
 use hemirad::output::{self, Exposure, Format, ToneMap};
 use hemirad::pipeline::{self, Caps, JobSettings, Timings, DEFAULT_ELEMENTS};
 use hemirad::report::{Report, ReportInput};
@@ -51,9 +52,9 @@ pub struct RenderArgs {
     /// Elements per shooting patch (1: every element shoots).
     #[arg(long, default_value_t = hemirad::mesh::DEFAULT_ELEMENTS_PER_PATCH)]
     patch_elements: usize,
-    /// Hemicube resolution (pixels along the top face; even).
-    #[arg(long, default_value_t = DEFAULT_HEMICUBE)]
-    hemicube: usize,
+    /// Hemicube resolution (pixels along the top face; even) [default: 128, with --adaptive 256]
+    #[arg(long)]
+    hemicube: Option<usize>,
     /// Stop when unshot power falls below this fraction of the emitted power.
     #[arg(long, default_value_t = DEFAULT_THRESHOLD)]
     threshold: f64,
@@ -158,7 +159,7 @@ pub fn run(args: RenderArgs) -> Result<()> {
         height: args.height,
         elements: args.elements,
         patch_elements: args.patch_elements,
-        hemicube: args.hemicube,
+        hemicube: args.hemicube.unwrap_or(if args.adaptive { ADAPTIVE_HEMICUBE } else { DEFAULT_HEMICUBE }),
         threshold: args.threshold,
         max_shots: args.max_shots,
         time_limit: args.time_limit,

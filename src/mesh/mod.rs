@@ -321,95 +321,115 @@ impl Mesh {
         self.elements.iter().map(|e| e.area).sum()
     }
 
-    /// Vertex display values: the mean of `values` (one per element) over each smoothing group,
-    /// indexed by group, each element weighted by the inverse distance from its centroid to the
-    /// vertex. On a uniform mesh that is close to the plain mean; on a graded one (adaptive
-    /// refinement) an area weight would let one big element, whose centroid is far away, outweigh
-    /// the small ones around the vertex: Cornell box, `--adaptive --elements 5600`, 1.99 → 1.79 % off
-    /// the light (seed 0), uniform 16 882 elements 1.597 → 1.596 %. Buried elements do not count: a
-    /// vertex on the rim of a block's footprint takes the value of the floor outside it.
-    pub fn group_means(&self, values: &[Rgb]) -> Vec<Rgb> {
-        let mut sum = vec![Rgb::ZERO; self.group_count];
-        let mut weight = vec![0.0f64; self.group_count];
-        for (e, el) in self.elements.iter().enumerate() {
-            if self.buried.get(e).copied().unwrap_or(false) {
-                continue;
-            }
-            let corners = self.faces[el.face as usize].v.map(|v| self.positions[v as usize]);
-            for (k, corner) in corners.iter().enumerate() {
-                let g = self.corner_group[3 * e + k] as usize;
-                let w = 1.0 / corner.distance(el.centroid).max(1e-300);
-                sum[g] += values[e] * w;
-                weight[g] += w;
+    /// Vertex display values for Gouraud shading, by group: a linear reconstruction per element,
+    /// evaluated at its corners and averaged.
+    ///
+    /// Element `e` holds one value `B_e` (W/m², per RGB channel), the mean over its area, which is
+    /// the value at its centroid `c_e` for radiosity linear across it. Its gradient `∇B_e` in the
+    /// element's plane is fitted by least squares to the elements that share one of its smoothing
+    /// groups (about a dozen), each weighted by 1/|c_n − c_e|²; the corner estimate
+    /// `B_e + ∇B_e·(v − c_e)` is limited to the range of the values it was fitted to (Barth &
+    /// Jespersen 1989: no new extremes, so a shadow edge does not ring) except on the surface's
+    /// boundary, where extrapolating past every centroid is the point; a vertex takes the
+    /// inverse-distance weighted mean of its elements' estimates, clamped at zero.
+    ///
+    /// Radiosity linear over a surface comes out exact at every vertex — on its boundary too, and
+    /// on graded meshes. A plain mean of the element values does not: at a boundary vertex it shows
+    /// the value half an element inside (a room's edges, where direct light falls to zero, come
+    /// out too bright), and next to a big element it shows that element's far-away centroid value.
+    /// Measured on the Cornell box (`hemirad render --width 256 --height 256`, off the light, seeds
+    /// 0–2): 16 882 elements 1.78 → 1.52 %, 4 246 elements 3.6 → 2.6 % (README, accuracy).
+    /// Buried elements do not count (a vertex on the rim of a block's footprint takes the value of
+    /// the floor outside it); elements with fewer than two neighbours in general position keep
+    /// their constant value.
+    pub fn corner_values(&self, values: &[Rgb]) -> Vec<Rgb> {
+        let live = |e: usize| !self.buried.get(e).copied().unwrap_or(false);
+        let n = self.elements.len();
+        // Elements of each group (CSR).
+        let mut start = vec![0u32; self.group_count + 1];
+        for e in (0..n).filter(|&e| live(e)) {
+            for k in 0..3 {
+                start[self.corner_group[3 * e + k] as usize + 1] += 1;
             }
         }
-        sum.iter().zip(&weight).map(|(&s, &w)| if w > 0.0 { s / w } else { Rgb::ZERO }).collect()
-    }
-
-    /// Vertex display values for Gouraud shading: [`Mesh::group_means`] inside each smoothing group,
-    /// and on its boundary (a room's concave edges, a block's rim, a contact line) a value
-    /// extrapolated through the adjacent elements instead of their mean.
-    ///
-    /// A plain mean puts a boundary vertex at the value half an element inside the surface, so
-    /// wherever light falls off towards an edge (direct light → 0 where a wall meets the ceiling, the
-    /// darkening along a contact) the edge is shown too bright by the gradient times half an element
-    /// — most of a uniform mesh's image error sits within a few pixels of such edges. This is the
-    /// Cohen & Greenberg (1985) scheme in its triangle form: the linear function over element `e`
-    /// has mean `B_e` (the element value, W/m²) and matches the interior corner values, so
-    /// - one boundary corner `v`, interior corners `a`, `b`: `B_v = 3 B_e − B_a − B_b`;
-    /// - two boundary corners, interior corner `w`: both get `1.5 B_e − 0.5 B_w` (the value where the
-    ///   line from `w` through the centroid meets the opposite edge);
-    /// - no interior corner: `B_e`.
-    ///
-    /// A boundary vertex takes the area-weighted mean of its elements' estimates, clamped at zero per
-    /// channel (extrapolating noise must never show negative light). Along a straight edge the
-    /// midpoint estimates of the elements on either side of a vertex straddle it, so radiosity
-    /// linear over the surface comes out nearly exact there; at a surface's corner the estimate is
-    /// off by the gradient along the edge times half an element. Inside the group the values are
-    /// the plain means.
-    pub fn corner_values(&self, values: &[Rgb]) -> Vec<Rgb> {
-        let mean = self.group_means(values);
-        let live = |e: usize| !self.buried.get(e).copied().unwrap_or(false);
-        let groups = |e: usize| [0, 1, 2].map(|k| self.corner_group[3 * e + k]);
-        // An edge, as its two corner groups, seen by one element only lies on the group's boundary.
+        for g in 0..self.group_count {
+            start[g + 1] += start[g];
+        }
+        let mut fill = start.clone();
+        let mut members = vec![0u32; start[self.group_count] as usize];
+        for e in (0..n).filter(|&e| live(e)) {
+            for k in 0..3 {
+                let g = self.corner_group[3 * e + k] as usize;
+                members[fill[g] as usize] = e as u32;
+                fill[g] += 1;
+            }
+        }
+        // A group on its surface's boundary (an edge, as its two corner groups, seen by one live
+        // element only): there the estimate extrapolates beyond every fitted centroid, which the
+        // limiter must allow.
         let mut edges: HashMap<(u32, u32), u32> = HashMap::new();
-        for e in (0..self.elements.len()).filter(|&e| live(e)) {
-            let g = groups(e);
+        for e in (0..n).filter(|&e| live(e)) {
+            let g = [0, 1, 2].map(|k| self.corner_group[3 * e + k]);
             for k in 0..3 {
                 let (a, b) = (g[k], g[(k + 1) % 3]);
                 *edges.entry((a.min(b), a.max(b))).or_insert(0) += 1;
             }
         }
         let mut boundary = vec![false; self.group_count];
-        for (&(a, b), &n) in &edges {
-            if n == 1 {
+        for (&(a, b), &count) in &edges {
+            if count == 1 {
                 boundary[a as usize] = true;
                 boundary[b as usize] = true;
             }
         }
         let mut sum = vec![Rgb::ZERO; self.group_count];
         let mut weight = vec![0.0f64; self.group_count];
+        let mut near: Vec<u32> = Vec::new();
         for (e, el) in self.elements.iter().enumerate().filter(|&(e, _)| live(e)) {
-            let g = groups(e);
-            let on = g.map(|g| boundary[g as usize]);
-            let inner: Vec<Rgb> = (0..3).filter(|&k| !on[k]).map(|k| mean[g[k] as usize]).collect();
-            let estimate = match inner.as_slice() {
-                [a, b] => values[e] * 3.0 - *a - *b,
-                [w] => values[e] * 1.5 - *w * 0.5,
-                _ => values[e],
+            near.clear();
+            for k in 0..3 {
+                let g = self.corner_group[3 * e + k] as usize;
+                near.extend(members[start[g] as usize..start[g + 1] as usize].iter().filter(|&&m| m as usize != e));
+            }
+            near.sort_unstable();
+            near.dedup();
+            let (t1, t2) = el.normal.any_orthonormal_pair();
+            let (mut a11, mut a12, mut a22) = (0.0, 0.0, 0.0);
+            let (mut b1, mut b2) = (Rgb::ZERO, Rgb::ZERO);
+            let (mut lo, mut hi) = (values[e], values[e]);
+            for &m in &near {
+                let d = self.elements[m as usize].centroid - el.centroid;
+                let (x, y) = (d.dot(t1), d.dot(t2));
+                let w = 1.0 / (x * x + y * y).max(1e-300);
+                let db = values[m as usize] - values[e];
+                a11 += w * x * x;
+                a12 += w * x * y;
+                a22 += w * y * y;
+                b1 += db * (w * x);
+                b2 += db * (w * y);
+                lo = lo.zip(values[m as usize], f64::min);
+                hi = hi.zip(values[m as usize], f64::max);
+            }
+            let det = a11 * a22 - a12 * a12;
+            let (g1, g2) = if near.len() >= 2 && det > 1e-9 * (a11 + a22) * (a11 + a22) {
+                ((b1 * a22 - b2 * a12) / det, (b2 * a11 - b1 * a12) / det)
+            } else {
+                (Rgb::ZERO, Rgb::ZERO)
             };
-            for k in (0..3).filter(|&k| on[k]) {
-                sum[g[k] as usize] += estimate * el.area;
-                weight[g[k] as usize] += el.area;
+            let corners = self.faces[el.face as usize].v.map(|v| self.positions[v as usize]);
+            for (k, corner) in corners.iter().enumerate() {
+                let d = *corner - el.centroid;
+                let g = self.corner_group[3 * e + k] as usize;
+                let mut est = values[e] + g1 * d.dot(t1) + g2 * d.dot(t2);
+                if !boundary[g] {
+                    est = est.zip(lo, f64::max).zip(hi, f64::min);
+                }
+                let w = 1.0 / d.length().max(1e-300);
+                sum[g] += est * w;
+                weight[g] += w;
             }
         }
-        let mut out = mean;
-        for (g, v) in out.iter_mut().enumerate() {
-            if boundary[g] && weight[g] > 0.0 {
-                *v = (sum[g] / weight[g]).map(|c| c.max(0.0));
-            }
-        }
-        out
+        sum.iter().zip(&weight).map(|(&s, &w)| if w > 0.0 { (s / w).map(|c| c.max(0.0)) } else { Rgb::ZERO }).collect()
     }
 
     /// Element of `face` on the side that faces point `p`, or [`NO_ELEMENT`].
@@ -722,32 +742,55 @@ mod tests {
         }
     }
 
-    /// Radiosity linear over the surface: element values are its centroid values (its means). The
-    /// boundary extrapolation must recover the edge values far better than plain means, which sit
-    /// half an element inside; nothing may come out negative.
+    /// The plain inverse-distance weighted mean of the element values at each group: what Gouraud
+    /// shading of element means usually shows, the baseline [`Mesh::corner_values`] improves on.
+    fn plain_means(m: &Mesh, values: &[Rgb]) -> Vec<Rgb> {
+        let mut sum = vec![Rgb::ZERO; m.group_count];
+        let mut weight = vec![0.0f64; m.group_count];
+        for (e, el) in m.elements.iter().enumerate() {
+            for k in 0..3 {
+                let g = m.corner_group[3 * e + k] as usize;
+                let w = 1.0 / m.positions[m.faces[el.face as usize].v[k] as usize].distance(el.centroid);
+                sum[g] += values[e] * w;
+                weight[g] += w;
+            }
+        }
+        sum.iter().zip(&weight).map(|(&s, &w)| s / w).collect()
+    }
+
+    /// Radiosity linear over the surface (element values are its centroid values, their means):
+    /// the reconstruction is exact at every vertex, boundary and corners included, where plain
+    /// means sit half an element inside. A step (a hard shadow) rings nowhere inside the surface,
+    /// and a steep fall to an edge cannot extrapolate below zero.
     #[test]
-    fn boundary_values_are_extrapolated() {
+    fn corner_values_reconstruct_linear_light_exactly() {
         let m = Mesh::build(&quad_scene(false), &MeshSettings::new(400));
         let f = |p: DVec3| Rgb::splat(1.0 + 3.0 * p.x + 0.5 * p.y);
         let values: Vec<Rgb> = m.elements.iter().map(|e| f(e.centroid)).collect();
-        let (mean, extrapolated) = (m.group_means(&values), m.corner_values(&values));
-        let (mut worst_mean, mut worst_extrapolated) = (0.0f64, 0.0f64);
+        let (mean, linear) = (plain_means(&m, &values), m.corner_values(&values));
+        let (mut worst_mean, mut worst_linear) = (0.0f64, 0.0f64);
         for (e, el) in m.elements.iter().enumerate() {
             for k in 0..3 {
                 let p = m.positions[m.faces[el.face as usize].v[k] as usize];
-                // The edges across the steep gradient, without the square's corners (where the
-                // midpoint estimates of the two edge elements do not straddle the vertex).
-                if (p.x > 1e-9 && p.x < 1.0 - 1e-9) || p.y < 1e-9 || p.y > 1.0 - 1e-9 {
-                    continue;
-                }
                 let g = m.corner_group[3 * e + k] as usize;
                 worst_mean = worst_mean.max((mean[g].r - f(p).r).abs());
-                worst_extrapolated = worst_extrapolated.max((extrapolated[g].r - f(p).r).abs());
+                worst_linear = worst_linear.max((linear[g].r - f(p).r).abs());
             }
         }
         assert!(worst_mean > 0.05, "{worst_mean}");
-        assert!(worst_extrapolated < 0.2 * worst_mean, "{worst_extrapolated} vs {worst_mean}");
-        // A steep fall to an edge cannot extrapolate below zero.
+        assert!(worst_linear < 1e-9, "{worst_linear}");
+
+        let step: Vec<Rgb> =
+            m.elements.iter().map(|e| Rgb::splat(if e.centroid.x < 0.43 { 1.0 } else { 5.0 })).collect();
+        let shown = m.corner_values(&step);
+        for (e, el) in m.elements.iter().enumerate() {
+            for k in 0..3 {
+                let p = m.positions[m.faces[el.face as usize].v[k] as usize];
+                let inside = p.x > 1e-9 && p.x < 1.0 - 1e-9 && p.y > 1e-9 && p.y < 1.0 - 1e-9;
+                let v = shown[m.corner_group[3 * e + k] as usize].r;
+                assert!(!inside || (1.0 - 1e-9..=5.0 + 1e-9).contains(&v), "ringing: {v} at {p}");
+            }
+        }
         let steep: Vec<Rgb> = m.elements.iter().map(|e| Rgb::splat((e.centroid.x - 0.1).max(0.0) * 10.0)).collect();
         assert!(m.corner_values(&steep).iter().all(|v| v.r >= 0.0 && v.is_finite()));
     }

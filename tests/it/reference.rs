@@ -1,4 +1,4 @@
-//! The default settings against a converged path-traced image of the same scene and camera
+//! The default and the adaptive settings against a converged path-traced image of the same scene and camera
 //! (`tests/pathtrace/`: Mitsuba 3, 16 384 samples per pixel, box-filtered pixels).
 
 use hemirad::metrics::{relative_l2, unlit_pixels};
@@ -12,12 +12,12 @@ fn read(name: &str) -> hemirad::render::LinearImage {
     decode_exr(&std::fs::read(&p).unwrap()).unwrap()
 }
 
-#[test]
-fn default_settings_are_close_to_the_path_tracer() {
+/// Off-light relative L2 error and element count of the Cornell box at 256² with `settings`.
+fn cornell_error(settings: JobSettings) -> (f64, f64, usize) {
     let reference = read("cornell_256.exr");
     let unlit = unlit_pixels(&read("cornell_256_mask.exr"));
     let scene = load_slice(hemirad::DEFAULT_SCENE, &NoExternal, "cornell.gltf", &ImportLimits::default()).unwrap();
-    let settings = JobSettings { width: Some(256), height: Some(256), ..JobSettings::default() };
+    let settings = JobSettings { width: Some(256), height: Some(256), ..settings };
     let prepared = pipeline::prepare(scene, &settings, &Caps::default(), 0.0).unwrap();
     let mut solver = Solver::new(&prepared.mesh, settings.solver());
     solver.run(&CancelToken::new(), &mut Quiet);
@@ -25,15 +25,39 @@ fn default_settings_are_close_to_the_path_tracer() {
     let all = relative_l2(&image, &reference, None).unwrap();
     let off_light = relative_l2(&image, &reference, Some(&unlit)).unwrap();
     println!(
-        "Cornell 256², defaults ({} elements, {} shots): relative L2 {:.2} % over all pixels, {:.2} % off the light",
+        "Cornell 256², {} elements, {} shots: relative L2 {:.2} % over all pixels, {:.2} % off the light",
         prepared.mesh.elements.len(),
         solver.progress().shots,
         all * 100.0,
         off_light * 100.0
     );
-    // Measured 1.68 % and 1.60 % (seeds 1 and 2: 1.64 %, 1.65 % off the light); the accuracy target
-    // is 2 %, and off the light the bound keeps what the boundary extrapolation and the strong
-    // shots won (1.78 % without them).
+    (all, off_light, prepared.mesh.elements.len())
+}
+
+#[test]
+fn default_settings_are_close_to_the_path_tracer() {
+    let (all, off_light, _) = cornell_error(JobSettings::default());
+    // Measured 1.68 % and 1.50 % (seeds 1 and 2: 1.51 %, 1.50 % off the light); the accuracy
+    // target is 2 %, and off the light the bound keeps what the linear reconstruction and the
+    // strong shots won (1.78 % without them).
     assert!(all < 0.02, "all pixels: {all}");
-    assert!(off_light < 0.017, "pixels not seeing the light: {off_light}");
+    assert!(off_light < 0.016, "pixels not seeing the light: {off_light}");
+}
+
+/// Adaptive meshing reaches the uniform default mesh's error (1.50 % off the light, 16 882
+/// elements) with at least three times fewer elements (`hemirad render --adaptive --elements
+/// 5000`, which takes R = 256).
+#[test]
+fn adaptive_meshing_matches_the_uniform_error_with_a_third_of_the_elements() {
+    let (_, uniform, n_uniform) = cornell_error(JobSettings::default());
+    let (_, adaptive, n_adaptive) = cornell_error(JobSettings {
+        elements: 5000,
+        adaptive: true,
+        hemicube: hemirad::adaptive::ADAPTIVE_HEMICUBE,
+        ..JobSettings::default()
+    });
+    assert!(3 * n_adaptive <= n_uniform, "{n_adaptive} adaptive against {n_uniform} uniform elements");
+    // Measured here: 4 913 elements, 1.50 % against the uniform mesh's 1.50 % (seeds 1 and 2 on
+    // the command line: 1.47 % and 1.46 %).
+    assert!(adaptive < uniform * 1.02, "adaptive {adaptive} against uniform {uniform}");
 }
