@@ -89,7 +89,7 @@ pub const DEFAULT_WEAK_SHOT: f64 = 1e-3;
 /// emitters' and the first bounces') decide most of the picture, and their aliasing does not
 /// average out over many shots the way the weak shots' does: a receiver smaller than a pixel's
 /// footprint gets none or a whole pixel of the light's power. Rendering them at 2R costs four times
-/// the pixels for a few dozen shots (on the Cornell box at the defaults, 1.10× the solve time).
+/// the pixels for a few dozen shots (on the Cornell box at the defaults, 1.08× the solve time).
 /// Measured on the Cornell box (`hemirad render --width 256 --height 256`, image error off the light
 /// against the path-traced reference): see the README's accuracy section.
 pub const DEFAULT_STRONG_SHOT: f64 = 5e-3;

@@ -296,26 +296,6 @@ impl Mesh {
         mesh
     }
 
-    /// Pairs of elements that share an edge on the same surface and side (each pair once).
-    pub fn edge_neighbours(&self) -> Vec<(u32, u32)> {
-        let mut by_edge: HashMap<(u32, u32, u32, bool), u32> = HashMap::new();
-        let mut out = Vec::new();
-        for (e, el) in self.elements.iter().enumerate() {
-            let v = self.faces[el.face as usize].v;
-            for k in 0..3 {
-                let (a, b) = (v[k], v[(k + 1) % 3]);
-                let key = (a.min(b), a.max(b), el.surface, el.side == Side::Back);
-                match by_edge.remove(&key) {
-                    Some(other) => out.push((other, e as u32)),
-                    None => {
-                        by_edge.insert(key, e as u32);
-                    }
-                }
-            }
-        }
-        out
-    }
-
     /// Total area of all elements (both sides of double-sided faces), m².
     pub fn element_area(&self) -> f64 {
         self.elements.iter().map(|e| e.area).sum()
