@@ -20,6 +20,7 @@ use crate::color::Rgb;
 use crate::scene::texture::Texture;
 use crate::scene::{Material, Scene, SurfaceSource, MAX_COORDINATE};
 use glam::{DVec3, Vec3};
+use rayon::prelude::*;
 use refine::{RefineStats, Tri};
 use std::collections::HashMap;
 
@@ -155,6 +156,9 @@ pub struct Mesh {
     pub lights: Vec<crate::scene::PointLight>,
     /// The triangles the hemicube draws (patch triangles, resolved to elements per pixel).
     pub draw: draw::DrawList,
+    /// Display topology, found at the first [`Mesh::corner_values`] (after [`Mesh::buried`] is
+    /// final: finding the buried elements resets it).
+    neighbourhood: std::sync::OnceLock<Neighbourhood>,
 }
 
 /// How to mesh.
@@ -261,6 +265,7 @@ impl Mesh {
     fn find_buried(&mut self) {
         let vis = crate::visibility::Visibility::new(self);
         self.buried = crate::visibility::buried_elements(self, &vis);
+        self.neighbourhood = std::sync::OnceLock::new();
     }
 
     /// A copy with every face that holds a marked element (one flag per element) bisected once,
@@ -323,88 +328,62 @@ impl Mesh {
     /// the floor outside it); elements with fewer than two neighbours in general position keep
     /// their constant value.
     pub fn corner_values(&self, values: &[Rgb]) -> Vec<Rgb> {
+        let nb = self.neighbourhood.get_or_init(|| Neighbourhood::of(self));
         let live = |e: usize| !self.buried.get(e).copied().unwrap_or(false);
-        let n = self.elements.len();
-        // Elements of each group (CSR).
-        let mut start = vec![0u32; self.group_count + 1];
-        for e in (0..n).filter(|&e| live(e)) {
-            for k in 0..3 {
-                start[self.corner_group[3 * e + k] as usize + 1] += 1;
-            }
-        }
-        for g in 0..self.group_count {
-            start[g + 1] += start[g];
-        }
-        let mut fill = start.clone();
-        let mut members = vec![0u32; start[self.group_count] as usize];
-        for e in (0..n).filter(|&e| live(e)) {
-            for k in 0..3 {
-                let g = self.corner_group[3 * e + k] as usize;
-                members[fill[g] as usize] = e as u32;
-                fill[g] += 1;
-            }
-        }
-        // A group on its surface's boundary (an edge, as its two corner groups, seen by one live
-        // element only): there the estimate extrapolates beyond every fitted centroid, which the
-        // limiter must allow.
-        let mut edges: HashMap<(u32, u32), u32> = HashMap::new();
-        for e in (0..n).filter(|&e| live(e)) {
-            let g = [0, 1, 2].map(|k| self.corner_group[3 * e + k]);
-            for k in 0..3 {
-                let (a, b) = (g[k], g[(k + 1) % 3]);
-                *edges.entry((a.min(b), a.max(b))).or_insert(0) += 1;
-            }
-        }
-        let mut boundary = vec![false; self.group_count];
-        for (&(a, b), &count) in &edges {
-            if count == 1 {
-                boundary[a as usize] = true;
-                boundary[b as usize] = true;
-            }
-        }
+        // Each element's three corner estimates and weights, in parallel (a snapshot of a
+        // million-element mesh renders this every time).
+        let estimates: Vec<[(Rgb, f64); 3]> = (0..self.elements.len())
+            .into_par_iter()
+            .map_init(Vec::new, |near: &mut Vec<u32>, e| {
+                if !live(e) {
+                    return [(Rgb::ZERO, 0.0); 3];
+                }
+                let el = &self.elements[e];
+                near.clear();
+                for k in 0..3 {
+                    near.extend(nb.members(self.corner_group[3 * e + k]).iter().filter(|&&m| m as usize != e));
+                }
+                near.sort_unstable();
+                near.dedup();
+                let (t1, t2) = el.normal.any_orthonormal_pair();
+                let (mut a11, mut a12, mut a22) = (0.0, 0.0, 0.0);
+                let (mut b1, mut b2) = (Rgb::ZERO, Rgb::ZERO);
+                let (mut lo, mut hi) = (values[e], values[e]);
+                for &m in near.iter() {
+                    let d = self.elements[m as usize].centroid - el.centroid;
+                    let (x, y) = (d.dot(t1), d.dot(t2));
+                    let w = 1.0 / (x * x + y * y).max(1e-300);
+                    let db = values[m as usize] - values[e];
+                    a11 += w * x * x;
+                    a12 += w * x * y;
+                    a22 += w * y * y;
+                    b1 += db * (w * x);
+                    b2 += db * (w * y);
+                    lo = lo.zip(values[m as usize], f64::min);
+                    hi = hi.zip(values[m as usize], f64::max);
+                }
+                let det = a11 * a22 - a12 * a12;
+                let (g1, g2) = if near.len() >= 2 && det > 1e-9 * (a11 + a22) * (a11 + a22) {
+                    ((b1 * a22 - b2 * a12) / det, (b2 * a11 - b1 * a12) / det)
+                } else {
+                    (Rgb::ZERO, Rgb::ZERO)
+                };
+                let corners = self.faces[el.face as usize].v.map(|v| self.positions[v as usize]);
+                [0, 1, 2].map(|k| {
+                    let d = corners[k] - el.centroid;
+                    let mut est = values[e] + g1 * d.dot(t1) + g2 * d.dot(t2);
+                    if !nb.boundary[self.corner_group[3 * e + k] as usize] {
+                        est = est.zip(lo, f64::max).zip(hi, f64::min);
+                    }
+                    (est, 1.0 / d.length().max(1e-300))
+                })
+            })
+            .collect();
         let mut sum = vec![Rgb::ZERO; self.group_count];
         let mut weight = vec![0.0f64; self.group_count];
-        let mut near: Vec<u32> = Vec::new();
-        for (e, el) in self.elements.iter().enumerate().filter(|&(e, _)| live(e)) {
-            near.clear();
-            for k in 0..3 {
+        for (e, corner) in estimates.iter().enumerate() {
+            for (k, &(est, w)) in corner.iter().enumerate() {
                 let g = self.corner_group[3 * e + k] as usize;
-                near.extend(members[start[g] as usize..start[g + 1] as usize].iter().filter(|&&m| m as usize != e));
-            }
-            near.sort_unstable();
-            near.dedup();
-            let (t1, t2) = el.normal.any_orthonormal_pair();
-            let (mut a11, mut a12, mut a22) = (0.0, 0.0, 0.0);
-            let (mut b1, mut b2) = (Rgb::ZERO, Rgb::ZERO);
-            let (mut lo, mut hi) = (values[e], values[e]);
-            for &m in &near {
-                let d = self.elements[m as usize].centroid - el.centroid;
-                let (x, y) = (d.dot(t1), d.dot(t2));
-                let w = 1.0 / (x * x + y * y).max(1e-300);
-                let db = values[m as usize] - values[e];
-                a11 += w * x * x;
-                a12 += w * x * y;
-                a22 += w * y * y;
-                b1 += db * (w * x);
-                b2 += db * (w * y);
-                lo = lo.zip(values[m as usize], f64::min);
-                hi = hi.zip(values[m as usize], f64::max);
-            }
-            let det = a11 * a22 - a12 * a12;
-            let (g1, g2) = if near.len() >= 2 && det > 1e-9 * (a11 + a22) * (a11 + a22) {
-                ((b1 * a22 - b2 * a12) / det, (b2 * a11 - b1 * a12) / det)
-            } else {
-                (Rgb::ZERO, Rgb::ZERO)
-            };
-            let corners = self.faces[el.face as usize].v.map(|v| self.positions[v as usize]);
-            for (k, corner) in corners.iter().enumerate() {
-                let d = *corner - el.centroid;
-                let g = self.corner_group[3 * e + k] as usize;
-                let mut est = values[e] + g1 * d.dot(t1) + g2 * d.dot(t2);
-                if !boundary[g] {
-                    est = est.zip(lo, f64::max).zip(hi, f64::min);
-                }
-                let w = 1.0 / d.length().max(1e-300);
                 sum[g] += est * w;
                 weight[g] += w;
             }
@@ -419,6 +398,59 @@ impl Mesh {
         } else {
             face.back
         }
+    }
+}
+
+/// Which live elements touch each smoothing group (CSR), and which groups lie on their surface's
+/// boundary: what [`Mesh::corner_values`] needs of the topology, found once per mesh.
+#[derive(Clone, Debug, Default)]
+struct Neighbourhood {
+    start: Vec<u32>,
+    members: Vec<u32>,
+    /// An edge, as its two corner groups, seen by one live element only: its groups are on the
+    /// boundary, where the estimate extrapolates beyond every fitted centroid, which the limiter
+    /// must allow.
+    boundary: Vec<bool>,
+}
+
+impl Neighbourhood {
+    fn of(mesh: &Mesh) -> Self {
+        let live = |e: &usize| !mesh.buried.get(*e).copied().unwrap_or(false);
+        let groups = |e: usize| [0, 1, 2].map(|k| mesh.corner_group[3 * e + k]);
+        let mut start = vec![0u32; mesh.group_count + 1];
+        for e in (0..mesh.elements.len()).filter(live) {
+            for g in groups(e) {
+                start[g as usize + 1] += 1;
+            }
+        }
+        for g in 0..mesh.group_count {
+            start[g + 1] += start[g];
+        }
+        let mut fill = start.clone();
+        let mut members = vec![0u32; start[mesh.group_count] as usize];
+        let mut edges: Vec<u64> = Vec::new();
+        for e in (0..mesh.elements.len()).filter(live) {
+            let g = groups(e);
+            for k in 0..3 {
+                members[fill[g[k] as usize] as usize] = e as u32;
+                fill[g[k] as usize] += 1;
+                let (a, b) = (g[k].min(g[(k + 1) % 3]), g[k].max(g[(k + 1) % 3]));
+                edges.push((u64::from(a) << 32) | u64::from(b));
+            }
+        }
+        edges.par_sort_unstable();
+        let mut boundary = vec![false; mesh.group_count];
+        for run in edges.chunk_by(|a, b| a == b) {
+            if run.len() == 1 {
+                boundary[(run[0] >> 32) as usize] = true;
+                boundary[(run[0] & u64::from(u32::MAX)) as usize] = true;
+            }
+        }
+        Neighbourhood { start, members, boundary }
+    }
+
+    fn members(&self, group: u32) -> &[u32] {
+        &self.members[self.start[group as usize] as usize..self.start[group as usize + 1] as usize]
     }
 }
 
@@ -556,6 +588,7 @@ fn assemble(
         textures,
         lights: Vec::new(),
         draw,
+        neighbourhood: std::sync::OnceLock::new(),
     }
 }
 
