@@ -208,8 +208,7 @@ mod tests {
         let cap = (crate::mesh::DEFAULT_ELEMENTS_PER_PATCH as f64 * AdaptiveSettings::default().initial_fraction)
             .round() as u32;
         assert!(mesh.patches.iter().all(|p| p.count <= cap), "{:?}", mesh.patches.iter().map(|p| p.count).max());
-        // Conforming: no vertex of a surface lies strictly inside an edge of the same surface (a
-        // T-vertex, where Gouraud shading would crack).
+        // Conforming within each surface: no T-vertices.
         for (si, _) in s.surfaces.iter().enumerate() {
             let faces: Vec<[u32; 3]> = mesh
                 .elements
@@ -218,18 +217,7 @@ mod tests {
                 .map(|e| mesh.faces[e.face as usize].v)
                 .collect();
             assert!(!faces.is_empty(), "surface {si} has no elements");
-            let used: std::collections::BTreeSet<u32> = faces.iter().flatten().copied().collect();
-            for f in &faces {
-                for k in 0..3 {
-                    let (a, b) = (mesh.positions[f[k] as usize], mesh.positions[f[(k + 1) % 3] as usize]);
-                    for &v in used.iter().filter(|v| !f.contains(v)) {
-                        let x = mesh.positions[v as usize];
-                        let t = (x - a).dot(b - a) / (b - a).length_squared();
-                        let off = (a + (b - a) * t).distance(x);
-                        assert!(!(t > 1e-9 && t < 1.0 - 1e-9 && off < 1e-9), "T-vertex {x} on edge {a} – {b}");
-                    }
-                }
-            }
+            crate::mesh::refine::tests::assert_conforming(&mesh.positions, &faces);
         }
     }
 }

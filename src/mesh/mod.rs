@@ -322,8 +322,9 @@ impl Mesh {
     /// on graded meshes. A plain mean of the element values does not: at a boundary vertex it shows
     /// the value half an element inside (a room's edges, where direct light falls to zero, come
     /// out too bright), and next to a big element it shows that element's far-away centroid value.
-    /// Measured on the Cornell box (`hemirad render --width 256 --height 256`, off the light, seeds
-    /// 0–2): 16 882 elements 1.78 → 1.52 %, 4 246 elements 3.6 → 2.6 % (README, accuracy).
+    /// Measured on the Cornell box (`hemirad render --width 256 --height 256`, off the light, mean
+    /// of seeds 0–2, against the boundary-only extrapolation it replaced): 16 882 elements 1.62 →
+    /// 1.50 %, 4 246 elements 3.05 → 2.57 % (README, accuracy).
     /// Buried elements do not count (a vertex on the rim of a block's footprint takes the value of
     /// the floor outside it); elements with fewer than two neighbours in general position keep
     /// their constant value.

@@ -314,7 +314,7 @@ pub fn to_budget(
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use proptest::prelude::*;
 
@@ -330,21 +330,22 @@ mod tests {
     }
 
     /// Every edge of a conforming mesh is used by at most two triangles, once in each direction,
-    /// and no vertex lies strictly inside another triangle's edge.
-    fn assert_conforming(p: &[DVec3], tris: &[Tri]) {
+    /// and no vertex lies strictly inside another triangle's edge (a T-vertex, where Gouraud
+    /// shading would crack).
+    pub(crate) fn assert_conforming(p: &[DVec3], tris: &[[u32; 3]]) {
         let mut directed = std::collections::HashSet::new();
         for t in tris {
             for i in 0..3 {
-                assert!(directed.insert((t.v[i], t.v[(i + 1) % 3])), "edge used twice in one direction");
+                assert!(directed.insert((t[i], t[(i + 1) % 3])), "edge used twice in one direction");
             }
         }
-        let used: std::collections::HashSet<u32> = tris.iter().flat_map(|t| t.v).collect();
+        let used: std::collections::HashSet<u32> = tris.iter().flatten().copied().collect();
         for t in tris {
             for i in 0..3 {
-                let (a, b) = (p[t.v[i] as usize], p[t.v[(i + 1) % 3] as usize]);
+                let (a, b) = (p[t[i] as usize], p[t[(i + 1) % 3] as usize]);
                 for &v in &used {
                     let q = p[v as usize];
-                    if v == t.v[i] || v == t.v[(i + 1) % 3] {
+                    if v == t[i] || v == t[(i + 1) % 3] {
                         continue;
                     }
                     let s = (q - a).dot(b - a) / (b - a).length_squared();
@@ -368,7 +369,7 @@ mod tests {
             })
             .sum();
         assert!((area - 1.0).abs() < 1e-12);
-        assert_conforming(&p, &out);
+        assert_conforming(&p, &out.iter().map(|t| t.v).collect::<Vec<_>>());
         for t in &out {
             assert!(longest_edge(t, &p).1.sqrt() <= 0.2 + 1e-12);
         }
@@ -385,7 +386,7 @@ mod tests {
             usize::MAX,
         )
         .unwrap();
-        assert_conforming(&p, &out);
+        assert_conforming(&p, &out.iter().map(|t| t.v).collect::<Vec<_>>());
         assert!(out.len() > 10);
     }
 
@@ -462,7 +463,7 @@ mod tests {
                 .collect();
             prop_assume!(!tris.is_empty());
             let (out, _) = uniform(&mut p, &tris, h, usize::MAX).unwrap();
-            assert_conforming(&p, &out);
+            assert_conforming(&p, &out.iter().map(|t| t.v).collect::<Vec<_>>());
         }
     }
 }
