@@ -1,7 +1,7 @@
 //! RGB triples and the two radiometric quantities hemirad moves around.
 //!
 //! Every light quantity is carried per RGB channel; form factors are scalar (geometry only).
-//! Two quantities must never be confused (RADIOSITY.md §6, "Units"):
+//! Two quantities must never be confused (docs/references.md §5):
 //!
 //! * [`Radiance`] `L` in W·m⁻²·sr⁻¹ — what glTF's `emissiveFactor × emissiveStrength` gives and what a
 //!   camera pixel (EXR) records;
@@ -38,12 +38,16 @@ impl Rgb {
         [self.r as f32, self.g as f32, self.b as f32]
     }
 
+    pub fn from_array([r, g, b]: [f64; 3]) -> Rgb {
+        Rgb::new(r, g, b)
+    }
+
     pub fn to_array(self) -> [f64; 3] {
         [self.r, self.g, self.b]
     }
 
     /// The scalar the shooter is chosen by and convergence is measured in: the channel sum
-    /// (Chen, Graphics Gems II). Any positive weighting gives the same fixed point (RADIOSITY.md §2.1).
+    /// (Chen, Graphics Gems II). Any positive weighting gives the same fixed point (docs/references.md §2.1).
     pub fn sum(self) -> f64 {
         self.r + self.g + self.b
     }

@@ -250,6 +250,11 @@ pub struct Solver<'m> {
     /// shooter's elements, 0 if unlit.
     row: Row,
     member_radiosity: Vec<f64>,
+    /// Per patch and channel, how the patch's last shot positive in that channel looked ([`Aim`]);
+    /// per element and channel, its share of that shot's power. A take-back of over-shot power in
+    /// a channel reuses them.
+    positive_aim: Vec<[Option<Aim>; 3]>,
+    positive_spread: Vec<[f64; 3]>,
     energy: Energy,
     /// Over-relaxation factor in use.
     omega: f64,
@@ -264,6 +269,19 @@ pub struct Solver<'m> {
     max_row_sum: f64,
     /// The power and coverage of the last shot (its row is `row`).
     last: Option<(Power, Coverage)>,
+}
+
+/// How a patch shot looks: the solver's shot number it was drawn for (its identity), its eye (a
+/// point of the patch and the normal there, metres), the hemicube's turn about the normal
+/// (radians), its resolution, and the patch's power as spread over its members (W, channel sum).
+#[derive(Clone, Copy, Debug)]
+struct Aim {
+    shot: u64,
+    point: DVec3,
+    normal: DVec3,
+    turn: f64,
+    resolution: Resolution,
+    member_power: f64,
 }
 
 impl<'m> Solver<'m> {
@@ -297,6 +315,8 @@ impl<'m> Solver<'m> {
             patch_shots: vec![0; mesh.patches.len()],
             row: Row::new(),
             member_radiosity: Vec::new(),
+            positive_aim: vec![[None; 3]; mesh.patches.len()],
+            positive_spread: vec![[0.0; 3]; mesh.elements.len()],
             energy: Energy { emitted, unshot: emitted, ..Energy::default() },
             landed_scalar: 0.0,
             shot_scalar: 0.0,
@@ -499,7 +519,67 @@ impl<'m> Solver<'m> {
     }
 
     /// One shot from patch `p`. On interruption nothing is changed.
+    ///
+    /// Overshooting hands out `ω ΔΦ` and leaves `(1 − ω) ΔΦ` on the shooter, so a patch's unshot
+    /// power goes negative in a channel when it was over-shot there. A take-back (the channels
+    /// where `ΔΦ < 0`) looks exactly as the patch's last shot positive in that channel did — same
+    /// eye, rotation, resolution and spread over the members, hence the same row — so it takes
+    /// light back from the receivers in the proportions it was handed out: with ω < 2 it takes
+    /// back less than that shot gave (`|ω (1 − ω) ΔΦ| < ω ΔΦ`), and no receiver's share from this
+    /// patch goes below zero. A take-back through a freshly aimed row would, on a small receiver
+    /// that the positive shot's pixels missed (the random rotation moves them). The positive and
+    /// the negative channels of a mixed-sign unshot power therefore go in separate shots; this one
+    /// takes back the channels that share the aim of the most negative channel, if any, or
+    /// otherwise hands out the positive channels through a fresh aim.
     pub fn shoot(&mut self, p: PatchId, interrupted: Interrupt<'_>) -> Result<Coverage, Interrupted> {
+        let i = p.index();
+        let full = (self.unshot[i] * self.omega).to_array();
+        let aims = self.positive_aim[i];
+        let most_negative = (0..3)
+            .filter_map(|c| aims[c].filter(|_| full[c] < 0.0).map(|aim| (c, aim)))
+            .min_by(|a, b| full[a.0].total_cmp(&full[b.0]));
+        let (aim, channels) = match most_negative {
+            Some((c, aim)) => {
+                let same = |k: usize| full[k] < 0.0 && aims[k].is_some_and(|a| a.shot == aim.shot);
+                self.member_radiosity.clear();
+                let spread = &self.positive_spread;
+                self.member_radiosity.extend(self.model.mesh.patch_members(p).iter().map(|&e| spread[e as usize][c]));
+                (aim, [same(0), same(1), same(2)])
+            }
+            None => {
+                // Every channel is positive here, or negative with no positive shot before it (none
+                // in a solve from non-negative emission).
+                let channels = [true; 3];
+                let aim = self.aim(p, Power(Rgb::from_array(full)));
+                for c in (0..3).filter(|&c| full[c] > 0.0) {
+                    for (&e, &b) in self.model.mesh.patch_members(p).iter().zip(&self.member_radiosity) {
+                        self.positive_spread[e as usize][c] = b;
+                    }
+                    self.positive_aim[i][c] = Some(aim);
+                }
+                (aim, channels)
+            }
+        };
+        let shot = Power(Rgb::from_array(std::array::from_fn(|c| if channels[c] { full[c] } else { 0.0 })));
+        let patch_shot = PatchShot {
+            patch: p,
+            point: aim.point,
+            normal: aim.normal,
+            turn: aim.turn,
+            resolution: aim.resolution,
+            member_radiosity: &self.member_radiosity,
+            member_power: aim.member_power,
+        };
+        let cov = self.patch_rows.fill(self.model, &patch_shot, &mut self.row, interrupted)?;
+        self.unshot[i] -= shot;
+        self.distribute(shot, cov);
+        self.max_row_sum = self.max_row_sum.max(cov.elements);
+        self.patch_shots[i] += 1;
+        Ok(cov)
+    }
+
+    /// A fresh aim for a shot of `shot` from patch `p` (and `member_radiosity` filled for it).
+    fn aim(&mut self, p: PatchId, shot: Power) -> Aim {
         let i = p.index();
         let [a, b, t] = shot_randoms(self.settings.seed, self.shots);
         let ((point, normal), turn) = if self.settings.randomize {
@@ -510,26 +590,9 @@ impl<'m> Solver<'m> {
         } else {
             (self.power_centroid(p), 0.0)
         };
-        // Overshooting: hand out ω times the unshot power, leaving (1 − ω) of it (negative for
-        // ω > 1) to be taken back by a later shot of this patch.
-        let shot = self.unshot[i] * self.omega;
         let member_power = self.spread_over_members(p);
         let resolution = self.resolution_for(shot.sum().abs());
-        let patch_shot = PatchShot {
-            patch: p,
-            point,
-            normal,
-            turn,
-            resolution,
-            member_radiosity: &self.member_radiosity,
-            member_power,
-        };
-        let cov = self.patch_rows.fill(self.model, &patch_shot, &mut self.row, interrupted)?;
-        self.unshot[i] -= shot;
-        self.distribute(shot, cov);
-        self.max_row_sum = self.max_row_sum.max(cov.elements);
-        self.patch_shots[i] += 1;
-        Ok(cov)
+        Aim { shot: self.shots, point, normal, turn, resolution, member_power }
     }
 
     /// Fills `member_radiosity` with how patch `p`'s power is spread over its elements (radiosity

@@ -11,6 +11,7 @@ mod fuzz_regressions;
 mod hard;
 mod import;
 mod invariants;
+mod modes;
 mod props;
 mod reference;
 mod scenes;

@@ -1,0 +1,126 @@
+//! Every form-factor mode (`--form-factors hemicube | hybrid | raycast`) solved for real: against a
+//! closed form, with the energy ledger checked after every shot and no element's radiosity below
+//! zero.
+
+use crate::common::*;
+use crate::invariants::Ledger;
+use glam::DVec3;
+use hemirad::analytic::perpendicular_rectangles;
+use hemirad::cancel::CancelToken;
+use hemirad::formfactor::FormFactors;
+use hemirad::mesh::MeshSettings;
+use hemirad::model::Model;
+use hemirad::scene::Scene;
+use hemirad::solver::{Solver, SolverSettings, StopReason};
+
+const MODES: [FormFactors; 3] = [FormFactors::Hemicube, FormFactors::Hybrid, FormFactors::Raycast];
+
+/// Solves `scene` in `mode` with the ledger checked after every shot; returns the solver's
+/// radiosity, its lowest channel value, and the stop reason.
+fn solve_checked(model: &Model, settings: SolverSettings) -> (Vec<hemirad::color::Radiosity>, f64, StopReason) {
+    let mut solver = Solver::new(model, settings);
+    let mut ledger = Ledger::new(&solver);
+    let stop = solver.run(&CancelToken::new(), &mut ledger);
+    let b = solver.radiosity().to_vec();
+    let lowest = b.iter().map(|v| v.min_channel()).fold(f64::INFINITY, f64::min);
+    (b, lowest, stop)
+}
+
+/// An emitter (radiance 1, ρ = 0) and, standing on its edge, a receiver (ρ = 0.5), both unit
+/// squares: the receiver's mean radiosity is `ρ π F₁₂` exactly (equal areas, so `F₂₁ = F₁₂`), and
+/// no light comes back.
+fn perpendicular_plates() -> Scene {
+    let mut s = Scene::new();
+    let light = s.add_material(material(0.0, 1.0));
+    let grey = s.add_material(material(0.5, 0.0));
+    add_quad(&mut s, "light", light, DVec3::ZERO, DVec3::X, DVec3::Y);
+    add_quad(&mut s, "receiver", grey, DVec3::new(0.0, 1.0, 0.0), DVec3::X, DVec3::Z);
+    s
+}
+
+#[test]
+fn perpendicular_plates_in_every_mode() {
+    let model = Model::of(&perpendicular_plates(), &MeshSettings::new(1024));
+    let exact = 0.5 * std::f64::consts::PI * perpendicular_rectangles(1.0, 1.0, 1.0);
+    for mode in MODES {
+        let settings = SolverSettings { threshold: 1e-6, form_factors: mode, ..SolverSettings::default() };
+        let (b, lowest, stop) = solve_checked(&model, settings);
+        assert_eq!(stop, StopReason::Converged, "{mode:?}");
+        let got = surface_mean(&model.mesh, &b, 1).r;
+        let rel = got / exact - 1.0;
+        println!("perpendicular plates, {mode:?}: B = {got:.7}, exact {exact:.7} ({:+.4} %)", rel * 100.0);
+        assert!(lowest >= 0.0, "{mode:?}: an element ends with radiosity {lowest}");
+        // Measured: hemicube +0.001 %, hybrid +0.004 %, raycast −0.074 %.
+        let bound = match mode {
+            FormFactors::Hemicube => 0.00003,
+            FormFactors::Hybrid => 0.0001,
+            FormFactors::Raycast => 0.002,
+        };
+        assert!(rel.abs() < bound, "{mode:?}: {got} vs {exact}");
+    }
+}
+
+/// The Cornell box, interreflecting, with overshooting: in every mode the ledger holds shot by
+/// shot and no element's solved radiosity goes below zero. Over-shot power is taken back through
+/// the row it went out by (`Solver::shoot`); taken back through a freshly rotated hemicube it left
+/// a few small elements below zero (down to −5e-3 W/m² at 2 000 elements, −1.5 at 20 000), hidden
+/// by the display's clamp. The hemicube alone aliases most, so it runs under several seeds.
+#[test]
+fn the_cornell_box_in_every_mode_keeps_its_ledger_and_no_negative_light() {
+    let scene = hemirad::scene::load_slice(
+        hemirad::DEFAULT_SCENE,
+        &hemirad::scene::NoExternal,
+        "cornell.gltf",
+        &hemirad::scene::ImportLimits::default(),
+    )
+    .unwrap();
+    let model = Model::of(&scene, &MeshSettings::new(2000));
+    let runs = MODES.iter().map(|&mode| (mode, 0)).chain((1..4).map(|seed| (FormFactors::Hemicube, seed)));
+    for (mode, seed) in runs {
+        let settings = SolverSettings { form_factors: mode, seed, ..SolverSettings::default() };
+        let (b, lowest, stop) = solve_checked(&model, settings);
+        let negative = b.iter().filter(|v| v.min_channel() < 0.0).count();
+        println!(
+            "Cornell box, {mode:?}, seed {seed}: {stop:?}, {negative} of {} elements below zero (lowest {lowest:e})",
+            b.len()
+        );
+        assert_eq!(stop, StopReason::Converged, "{mode:?}");
+        assert_eq!(negative, 0, "{mode:?}, seed {seed}: lowest radiosity {lowest}");
+    }
+}
+
+/// Two unit squares a quarter metre apart — inside each other's near field, where the hybrid and
+/// the ray-cast sources find visibility by shadow rays — split down the middle by a black baffle
+/// standing from one to the other. Each half of the emitter (radiance 1, ρ = 0) then sees only
+/// the facing half of the receiver (ρ = 0.5): the receiver's mean radiosity is `ρ π F` with `F`
+/// the factor between directly opposed ½ × 1 rectangles (Howell C-11). Without the baffle's
+/// shadow it would be `ρ π F(1 × 1)`, 24 % more.
+#[test]
+fn a_baffle_inside_the_near_field_casts_its_shadow() {
+    let h = 0.25;
+    let mut s = Scene::new();
+    let light = s.add_material(material(0.0, 1.0));
+    let grey = s.add_material(material(0.5, 0.0));
+    let black = s.add_material(material(0.0, 0.0));
+    add_quad(&mut s, "light", light, DVec3::ZERO, DVec3::X, DVec3::Y);
+    add_quad(&mut s, "receiver", grey, DVec3::new(0.0, 0.0, h), DVec3::Y, DVec3::X);
+    add_quad(&mut s, "baffle", black, DVec3::new(0.5, 0.0, 0.0), DVec3::Y, DVec3::new(0.0, 0.0, h));
+    let model = Model::of(&s, &MeshSettings::new(2048));
+    let exact = 0.5 * std::f64::consts::PI * hemirad::analytic::parallel_rectangles(0.5, 1.0, h);
+    let open = 0.5 * std::f64::consts::PI * hemirad::analytic::parallel_rectangles(1.0, 1.0, h);
+    for mode in MODES {
+        let settings = SolverSettings { threshold: 1e-6, form_factors: mode, ..SolverSettings::default() };
+        let (b, lowest, stop) = solve_checked(&model, settings);
+        assert_eq!(stop, StopReason::Converged, "{mode:?}");
+        assert!(lowest >= 0.0, "{mode:?}: an element ends with radiosity {lowest}");
+        let got = surface_mean(&model.mesh, &b, 1).r;
+        let rel = got / exact - 1.0;
+        println!(
+            "baffle between plates {h} m apart, {mode:?}: B = {got:.6}, exact {exact:.6} ({:+.3} %; unshadowed {open:.6})",
+            rel * 100.0
+        );
+        // Measured: hemicube +0.20 %, hybrid +0.17 %, raycast +0.42 %.
+        let bound = if mode == FormFactors::Raycast { 0.01 } else { 0.005 };
+        assert!(rel.abs() < bound, "{mode:?}: {got} vs {exact}");
+    }
+}
