@@ -1,7 +1,7 @@
 //! Adaptive meshing: fine elements only where the picture needs them.
 //!
 //! A uniform mesh wastes elements where light is flat and is too coarse at shadow edges, contacts
-//! and near lights (RADIOSITY.md §3, §8: "the mesh, not the hemicube, limits a well-built shooter").
+//! and near lights (docs/references.md §3: the mesh, not the hemicube, limits a well-built shooter).
 //! Here the mesh starts at a fraction of the element budget; each round solves it roughly (to
 //! [`AdaptiveSettings::round_threshold`] unshot: the direct light and the first bounces, which carry
 //! the sharp features), estimates per element the error of the Gouraud picture (see [`mark`]), and

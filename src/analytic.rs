@@ -1,6 +1,6 @@
 //! Exact form factors: the independent answers hemicube results are checked against.
 //!
-//! All in f64. References: RADIOSITY.md §4 (Lambert's contour integral; Howell's catalogue C-11 and
+//! All in f64. References: docs/references.md §4 (Lambert's contour integral; Howell's catalogue C-11 and
 //! C-14 as given there, with their check values in the tests below).
 
 use glam::DVec3;
@@ -95,7 +95,7 @@ mod tests {
 
     #[test]
     fn howell_check_values() {
-        // RADIOSITY.md §4.1 and §4.2 [computed there].
+        // docs/references.md §4.1 and §4.2 [computed there].
         for (c, f) in [(0.1, 0.826995), (0.5, 0.415253), (1.0, 0.199825), (2.0, 0.068590), (5.0, 0.012404)] {
             assert!((parallel_rectangles(1.0, 1.0, c) - f).abs() < 1e-6, "c = {c}");
         }
@@ -119,7 +119,7 @@ mod tests {
         let f = point_to_polygon(DVec3::ZERO, DVec3::Z, &square(1.0));
         assert!((f - point_to_polygon(DVec3::ZERO, DVec3::Z, &rev)).abs() < 1e-15);
         // Centre of a unit square to a parallel unit square at distance 1, closed form:
-        // 4 × G(0.5, 0.5) with the corner function of RADIOSITY.md §1.2 scaled to height 1.
+        // 4 × G(0.5, 0.5) with the corner function of docs/references.md §1.2 scaled to height 1.
         let g = |x: f64, y: f64| {
             (x / (1.0 + x * x).sqrt() * (y / (1.0 + x * x).sqrt()).atan()
                 + y / (1.0 + y * y).sqrt() * (x / (1.0 + y * y).sqrt()).atan())
@@ -156,7 +156,7 @@ mod tests {
         let c = clip_to_hemisphere(DVec3::ZERO, DVec3::Z, &wall);
         assert_eq!(c.len(), 4);
         assert!(c.iter().all(|v| v.z >= 0.0));
-        // Top face (z = 1 plane, half-width 1) carries 0.554126 of the hemisphere (RADIOSITY.md §1.2).
+        // Top face (z = 1 plane, half-width 1) carries 0.554126 of the hemisphere (docs/references.md §1.2).
         let top = [
             DVec3::new(-1.0, -1.0, 1.0),
             DVec3::new(1.0, -1.0, 1.0),

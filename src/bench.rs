@@ -5,7 +5,7 @@
 //! * `parallel`, `perpendicular` — unit plates, an emitter (radiance 1, ρ = 0) and a receiver
 //!   (ρ = 0.5): each receiver element's exact radiosity is `ρ π F(centroid → emitter)` by Lambert's
 //!   contour integral, its surface mean `ρ π F₁₂` by Howell's closed forms.
-//! * `sphere` — a closed sphere with a glowing cap: `B_i = E_i + ρ Ē / (1 − ρ)` (RADIOSITY.md §4.4).
+//! * `sphere` — a closed sphere with a glowing cap: `B_i = E_i + ρ Ē / (1 − ρ)` (docs/references.md §4.4).
 //! * `box` — a closed box, uniform ρ = 0.9: energy balance gives the area mean `Ē / (1 − ρ)`.
 //! * `cornell` — the independent [`crate::reference`] solver on the same mesh (element and surface
 //!   error), and a converged path-traced image when one is at hand (image error).
@@ -403,6 +403,7 @@ mod tests {
             let r = run(&case, &scene.build());
             let last = r.checkpoints.last().unwrap();
             let e = analytic_errors(scene, &r.model.mesh, &last.radiosity);
+            println!("{scene:?}: {e:?}");
             assert!(e.surface.unwrap() < 0.02, "{scene:?}: {e:?}");
             if let Some(el) = e.element {
                 assert!(el < 0.05, "{scene:?}: {e:?}");

@@ -1,6 +1,6 @@
 //! The hemicube: one row of form factors `F_ij` from a point on shooter `i` to every element `j`.
 //!
-//! Geometry (Cohen & Greenberg 1985; RADIOSITY.md §1): in a local frame at the shooting point
+//! Geometry (Cohen & Greenberg 1985; docs/references.md §1): in a local frame at the shooting point
 //! (`z` = normal), a full top face at `z = 1` (`x, y ∈ [−1, 1]`) and four half side faces at
 //! `x = ±1`, `y = ±1` (`z ∈ [0, 1]`), `R` pixels along a full edge (`3R²` pixels in all). Each face is
 //! a 90° perspective view rendered into an item buffer (element id) with a z-buffer; the form factor
@@ -585,7 +585,7 @@ mod tests {
 
     #[test]
     fn face_totals_match_the_exact_split() {
-        // RADIOSITY.md §1.2: top 0.554126, each side 0.111468.
+        // docs/references.md §1.2: top 0.554126, each side 0.111468.
         let d = DeltaFormFactors::new(64);
         let top: f64 = d.top.iter().sum();
         let side: f64 = d.side.iter().sum();

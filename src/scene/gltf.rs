@@ -1,7 +1,7 @@
 //! glTF 2.0 (`.gltf` and `.glb`) → [`Scene`].
 //!
 //! The gltf crate parses and validates the JSON; everything that touches bytes is checked here first,
-//! because gltf 1.4.1 trusts its input in places (SERVICE.md §1.6): buffers are resolved by our own
+//! because gltf 1.4.1 trusts its input in places (docs/references.md §7): buffers are resolved by our own
 //! code ([`super::uri`]), every accessor's extent is bounds-checked with overflow-checked arithmetic
 //! before the crate's reader sees it, index values are checked against the vertex count, and the node
 //! graph is walked iteratively with a visited set (a cycle passes the crate's validation). The whole

@@ -18,7 +18,7 @@ use crate::color::{Radiance, Rgb};
 use glam::{DVec3, Vec3};
 
 /// Largest diffuse reflectance accepted per channel. A closed scene with ρ = 1 absorbs nothing and the
-/// shooting loop could never converge (RADIOSITY.md §7), so higher values are clamped with a warning.
+/// shooting loop could never converge (docs/references.md §6), so higher values are clamped with a warning.
 pub const MAX_REFLECTANCE: f64 = 0.999;
 
 /// Coordinates beyond this many metres are treated like non-finite ones: no scene of buildings or

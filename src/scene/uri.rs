@@ -1,7 +1,7 @@
 //! Resolving the URIs a glTF file uses for buffers and images — safely.
 //!
 //! `gltf::import` resolves `../` and `file://` against the real filesystem and panics on a malformed
-//! percent escape (SERVICE.md §1.6), so hemirad resolves URIs itself: `data:` URIs are decoded here,
+//! percent escape (docs/references.md §7), so hemirad resolves URIs itself: `data:` URIs are decoded here,
 //! every other URI must be a plain relative path (no scheme, no absolute path, no `..`, no empty or `.`
 //! segment games) that a [`Resolve`] implementation maps to bytes. Nothing here ever touches the
 //! network, and [`DirResolver`] never leaves its folder.

@@ -1,4 +1,4 @@
-//! Form factors against closed forms (RADIOSITY.md §4).
+//! Form factors against closed forms (docs/references.md §4).
 
 use crate::common::*;
 use glam::{DVec3, Vec3};
@@ -93,9 +93,9 @@ fn area_averaged_hemicubes_approach_howell() {
             ep * 100.0,
             eq * 100.0
         );
-        assert!(ep.abs() < 0.005, "parallel R = {r}: {par} vs {exact_par}");
-        // Near the shared edge one point per element under-counts the contact (proximity error).
-        assert!(eq.abs() < 0.02, "perpendicular R = {r}: {perp} vs {exact_perp}");
+        // Measured at R = 64…512: parallel at most +0.059 %, perpendicular at most −0.015 %.
+        assert!(ep.abs() < 0.0015, "parallel R = {r}: {par} vs {exact_par}");
+        assert!(eq.abs() < 0.0004, "perpendicular R = {r}: {perp} vs {exact_perp}");
     }
 }
 
@@ -114,5 +114,6 @@ fn one_bounce_between_parallel_plates() {
     let exact = 0.5 * parallel_rectangles(1.0, 1.0, 1.0) * std::f64::consts::PI;
     let rel = (got - exact) / exact;
     println!("parallel plates, one bounce: B = {got:.6}, exact {exact:.6} ({:+.3} %)", rel * 100.0);
-    assert!(rel.abs() < 0.005, "{got} vs {exact}");
+    // Measured +0.013 %.
+    assert!(rel.abs() < 0.00035, "{got} vs {exact}");
 }

@@ -1,4 +1,4 @@
-//! Closed scenes with known answers, and energy bookkeeping (RADIOSITY.md §4.4, §4.5).
+//! Closed scenes with known answers, and energy bookkeeping (docs/references.md §4.4, §4.5).
 
 use crate::common::*;
 use glam::DVec3;
@@ -16,7 +16,7 @@ fn rel_rms(values: &[(f64, f64)]) -> f64 {
 
 #[test]
 fn closed_sphere_with_a_partial_emitter_matches_the_closed_form() {
-    // Inside a sphere F_ij = A_j / A_total, so B_i = E_i + ρ Ē / (1 − ρ) (RADIOSITY.md §4.4).
+    // Inside a sphere F_ij = A_j / A_total, so B_i = E_i + ρ Ē / (1 − ρ) (docs/references.md §4.4).
     let (p, tris) = inward_icosphere(3, 1.0);
     let rho = 0.5;
     let mut s = Scene::new();
@@ -52,7 +52,8 @@ fn closed_sphere_with_a_partial_emitter_matches_the_closed_form() {
     );
     // Facets are flat (F_ii = 0) and sit inside the sphere, so the tessellation itself is off by a
     // little; element noise is the hemicube's aliasing.
-    assert!(rms < 0.03, "RMS {rms}");
+    // Measured 0.135 % at 1 280 facets.
+    assert!(rms < 0.0035, "RMS {rms}");
     assert!((wall_mean / wall_exact - 1.0).abs() < 0.01);
     assert!(energy.escaped.sum() < 1e-6 * energy.emitted.sum(), "a closed sphere leaks: {:?}", energy.escaped);
 }
@@ -151,7 +152,7 @@ fn power_is_conserved_shot_by_shot_in_the_cornell_box() {
 
 #[test]
 fn overshooting_needs_fewer_shots_in_a_bright_room() {
-    // RADIOSITY.md §2.3: with ρ = 0.95 plain shooting needs many passes over the room; handing out
+    // docs/references.md §2.3: with ρ = 0.95 plain shooting needs many passes over the room; handing out
     // more than the unshot power (and taking the excess back later) converges in far fewer shots.
     let rho = 0.95;
     let s = closed_box(rho, 1.0);

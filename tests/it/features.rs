@@ -140,8 +140,9 @@ fn point_light_irradiance_follows_the_inverse_square_law() {
         rms * 100.0,
         worst * 100.0
     );
-    assert!(rms < 0.02, "{rms}");
-    assert!(worst < 0.05, "{worst}");
+    // Measured: RMS 0.13 %, worst 0.25 %.
+    assert!(rms < 0.0035, "{rms}");
+    assert!(worst < 0.006, "{worst}");
     let e = solver.energy();
     assert!(((e.absorbed + e.escaped + e.unshot).r / e.emitted.r - 1.0).abs() < 1e-9);
     // A point light of intensity I sends 4π I; the floor below catches what its solid angle holds.
