@@ -369,3 +369,77 @@ fn job_validators_and_event_ids_never_repeat_across_a_crash() {
         assert!(e.id.parse::<u64>().unwrap() > newest_before, "event id {} was used before the crash", e.id);
     }
 }
+
+/// A value other than its default for every job setting, as `name=value` (a flag without a
+/// value for the CLI's booleans). The test below refuses a setting missing from this list, so a
+/// new one is covered as soon as it is declared.
+const EVERY_SETTING: [(&str, &str); 19] = [
+    ("width", "40"),
+    ("height", "30"),
+    ("elements", "3000"),
+    ("patch_elements", "8"),
+    ("hemicube", "96"),
+    ("threshold", "0.003"),
+    ("max_shots", "100000"),
+    ("time_limit", "500"),
+    ("camera", "0"),
+    ("supersample", "3"),
+    ("exposure", "-0.5"),
+    ("tonemap", "reinhard"),
+    ("seed", "7"),
+    ("fixed_hemicube", "true"),
+    ("overshoot", "1.3"),
+    ("adaptive", "true"),
+    ("form_factors", "raycast"),
+    ("weak_shot", "0.002"),
+    ("strong_shot", "0.02"),
+];
+
+#[test]
+fn every_setting_survives_a_kill_and_gives_the_cli_s_bytes() {
+    // The list names every declared setting, each with a value that is not its default.
+    let defaults = serde_json::to_value(hemirad::settings::Settings::default()).unwrap();
+    let declared: std::collections::BTreeSet<&str> = defaults.as_object().unwrap().keys().map(String::as_str).collect();
+    let listed: std::collections::BTreeSet<&str> = EVERY_SETTING.iter().map(|(k, _)| *k).collect();
+    assert_eq!(listed, declared, "EVERY_SETTING must list every setting");
+    let given = hemirad::settings::Settings::from_pairs(EVERY_SETTING.iter().map(|&(k, v)| (k, v.to_owned()))).unwrap();
+    let given = serde_json::to_value(given).unwrap();
+    for (k, _) in EVERY_SETTING {
+        assert_ne!(given[k], defaults[k], "{k} is given its default");
+    }
+
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path();
+    let mut s = start(dir);
+    let query: Vec<String> = EVERY_SETTING.iter().map(|(k, v)| format!("{k}={v}")).collect();
+    let id = submit_cornell(&s, &query.join("&"));
+    wait_for(&s, &id, "solving", |j| j["state"] == "running" && j["progress"]["shots"].as_u64() > Some(0));
+    s.kill();
+    let s = start(dir);
+    let j = wait_state(&s, &id, "converged");
+    assert!(s.log().contains("queued again after a restart"), "the job was not caught mid-solve: {}", s.log());
+    assert_eq!(j["settings"], given, "the job's settings read back as given");
+
+    let out = tempfile::tempdir().unwrap();
+    let (png, exr, report) = (out.path().join("m.png"), out.path().join("m.exr"), out.path().join("m.json"));
+    let mut cli = std::process::Command::new(env!("CARGO_BIN_EXE_hemirad"));
+    cli.args(["render", "-q"]);
+    for (k, v) in EVERY_SETTING {
+        let flag = format!("--{}", k.replace('_', "-"));
+        match v {
+            "true" => cli.arg(flag),
+            _ => cli.arg(flag).arg(v),
+        };
+    }
+    let run = cli.arg("-o").arg(&png).arg("-o").arg(&exr).arg("--report").arg(&report).output().unwrap();
+    assert!(run.status.success(), "{}", String::from_utf8_lossy(&run.stderr));
+    let served_png = get(&s.url(&format!("/v1/jobs/{id}/image.png")));
+    assert!(served_png.body == std::fs::read(&png).unwrap(), "the PNG differs from the CLI's");
+    let served_exr = exr_pixels(&get(&s.url(&format!("/v1/jobs/{id}/image.exr"))).body);
+    assert!(served_exr.pixels == exr_pixels(&std::fs::read(&exr).unwrap()).pixels, "the EXR differs from the CLI's");
+    let served: Value = get(&s.url(&format!("/v1/jobs/{id}/report.json"))).json();
+    let cli_report: Value = serde_json::from_slice(&std::fs::read(&report).unwrap()).unwrap();
+    for k in ["settings", "elements", "shots", "stop_reason", "energy", "surfaces"] {
+        assert_eq!(served[k], cli_report[k], "the report's {k} differs from the CLI's");
+    }
+}
