@@ -404,9 +404,16 @@ mod tests {
             let last = r.checkpoints.last().unwrap();
             let e = analytic_errors(scene, &r.model.mesh, &last.radiosity);
             println!("{scene:?}: {e:?}");
-            assert!(e.surface.unwrap() < 0.02, "{scene:?}: {e:?}");
+            // Measured: surface mean 0.030 % (parallel), 0.005 % (perpendicular), rounding (box);
+            // element RMS 1.5 % and 2.3 %.
+            let (surface, element) = match scene {
+                CaseScene::Parallel => (0.0008, 0.04),
+                CaseScene::Perpendicular => (0.00015, 0.06),
+                _ => (1e-12, 0.0),
+            };
+            assert!(e.surface.unwrap() < surface, "{scene:?}: {e:?}");
             if let Some(el) = e.element {
-                assert!(el < 0.05, "{scene:?}: {e:?}");
+                assert!(el < element, "{scene:?}: {e:?}");
             }
         }
     }

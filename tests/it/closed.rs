@@ -54,7 +54,8 @@ fn closed_sphere_with_a_partial_emitter_matches_the_closed_form() {
     // little; element noise is the hemicube's aliasing.
     // Measured 0.135 % at 1 280 facets.
     assert!(rms < 0.0035, "RMS {rms}");
-    assert!((wall_mean / wall_exact - 1.0).abs() < 0.01);
+    // Measured +0.086 %.
+    assert!((wall_mean / wall_exact - 1.0).abs() < 0.0025);
     assert!(energy.escaped.sum() < 1e-6 * energy.emitted.sum(), "a closed sphere leaks: {:?}", energy.escaped);
 }
 

@@ -89,12 +89,13 @@ fn the_cornell_box_in_every_mode_keeps_its_ledger_and_no_negative_light() {
     }
 }
 
-/// Two unit squares a quarter metre apart — inside each other's near field, where the hybrid and
-/// the ray-cast sources find visibility by shadow rays — split down the middle by a black baffle
-/// standing from one to the other. Each half of the emitter (radiance 1, ρ = 0) then sees only
-/// the facing half of the receiver (ρ = 0.5): the receiver's mean radiosity is `ρ π F` with `F`
-/// the factor between directly opposed ½ × 1 rectangles (Howell C-11). Without the baffle's
-/// shadow it would be `ρ π F(1 × 1)`, 24 % more.
+/// Two unit squares a quarter metre apart, split down the middle by a black baffle standing from
+/// one to the other. Each half of the emitter (radiance 1, ρ = 0) then sees only the facing half
+/// of the receiver (ρ = 0.5): the receiver's mean radiosity is `ρ π F` with `F` the factor
+/// between directly opposed ½ × 1 rectangles (Howell C-11). Without the baffle's shadow it would
+/// be `ρ π F(1 × 1)`, 24 % more. (Known gap: with the near field's shadow rays planted always
+/// clear this still passes — the receivers across the baffle fall outside the shooters' near
+/// field or the hemicube's total rules the row — so near-field visibility needs a sharper test.)
 #[test]
 fn a_baffle_inside_the_near_field_casts_its_shadow() {
     let h = 0.25;
