@@ -151,7 +151,7 @@ pub fn run(args: BenchArgs, peak: &dyn Fn() -> (usize, usize)) -> Result<()> {
             let key = (case.elements, case.patch_elements);
             if let std::collections::hash_map::Entry::Vacant(v) = references.entry(key) {
                 eprintln!("reference solve on {} elements...", r.mesh.elements.len());
-                let sol = hemirad::reference::solve(&r.mesh);
+                let sol = hemirad::reference::solve(scene, &r.mesh);
                 eprintln!("  {:.1} s, {} form factors, {} Gauss–Seidel sweeps", sol.seconds, sol.pairs, sol.sweeps);
                 v.insert((sol.radiosity, sol.seconds));
             }

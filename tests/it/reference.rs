@@ -1,11 +1,14 @@
 //! The default and the adaptive settings against a converged path-traced image of the same scene and camera
-//! (`tests/pathtrace/`: Mitsuba 3, 16 384 samples per pixel, box-filtered pixels).
+//! (`tests/pathtrace/`: Mitsuba 3, 16 384 samples per pixel, box-filtered pixels), and the element
+//! radiosity against the independent reference solver.
 
+use hemirad::mesh::{Mesh, MeshSettings};
 use hemirad::metrics::{relative_l2, unlit_pixels};
 use hemirad::output::decode_exr;
 use hemirad::pipeline::{self, Caps, JobSettings};
+use hemirad::reference::element_error;
 use hemirad::scene::{load_slice, ImportLimits, NoExternal};
-use hemirad::solver::{CancelToken, Quiet, Solver};
+use hemirad::solver::{CancelToken, Quiet, Solver, SolverSettings};
 
 fn read(name: &str) -> hemirad::render::LinearImage {
     let p = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/pathtrace/reference").join(name);
@@ -60,4 +63,27 @@ fn adaptive_meshing_matches_the_uniform_error_with_a_third_of_the_elements() {
     // Measured here: 4 913 elements, 1.50 % against the uniform mesh's 1.50 % (seeds 1 and 2 on
     // the command line: 1.47 % and 1.46 %).
     assert!(adaptive < uniform * 1.02, "adaptive {adaptive} against uniform {uniform}");
+}
+
+/// The progressive solver at its defaults against the independent reference solver
+/// (`hemirad::reference`: quadrature kernels, brute-force rays against the scene's own triangles,
+/// Gauss–Seidel) on the same mesh of the Cornell box: element radiosity, area-weighted relative RMS.
+#[test]
+fn the_progressive_solver_matches_the_reference_solver() {
+    let scene = load_slice(hemirad::DEFAULT_SCENE, &NoExternal, "cornell.gltf", &ImportLimits::default()).unwrap();
+    let mesh = Mesh::build(&scene, &MeshSettings::new(2000));
+    let mut solver = Solver::new(&mesh, SolverSettings::default());
+    solver.run(&CancelToken::new(), &mut Quiet);
+    let reference = hemirad::reference::solve(&scene, &mesh);
+    let error = element_error(&mesh, &solver.display_radiosity(), &reference.radiosity);
+    println!(
+        "Cornell box, {} elements: element error {:.3} % against the reference ({:.1} s, {} rays)",
+        mesh.elements.len(),
+        100.0 * error,
+        reference.seconds,
+        reference.rays
+    );
+    // Measured 0.309 % (`cargo test --test it progressive_solver_matches -- --nocapture`); the
+    // reference's own error here is about 0.02 % (`reference::tests::the_reference_solver_converges`).
+    assert!(error < 0.007, "element error {error}");
 }
