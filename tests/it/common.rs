@@ -7,10 +7,10 @@ use hemirad::mesh::{Mesh, MeshSettings};
 use hemirad::scene::{Material, Scene};
 use hemirad::solver::{CancelToken, Quiet, Solver, SolverSettings, StopReason};
 
-/// Where the shared real-world scenes live, when this checkout sits beside them.
-pub fn shared_scenes() -> Option<std::path::PathBuf> {
-    let p = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/scenes");
-    p.is_dir().then_some(p)
+/// The real-world scenes the tests read, kept in the repository (`tests/scenes/`, each folder with
+/// its source and licence), so no test depends on anything outside it.
+pub fn scenes_dir() -> std::path::PathBuf {
+    std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/scenes")
 }
 
 pub fn material(rho: f64, emission: f64) -> Material {
@@ -59,10 +59,13 @@ pub fn inward_icosphere(levels: u32, r: f32) -> (Vec<Vec3>, Vec<[u32; 3]>) {
     (p.into_iter().map(|q| q * r).collect(), t)
 }
 
-/// Every `.gltf` and `.glb` under the shared scenes folder, sorted (empty when it is absent).
-pub fn shared_scene_files() -> Vec<std::path::PathBuf> {
+/// How many `.gltf` and `.glb` files `tests/scenes` holds (its README lists them).
+pub const SCENE_FILES: usize = 32;
+
+/// Every `.gltf` and `.glb` under [`scenes_dir`], sorted.
+pub fn scene_files() -> Vec<std::path::PathBuf> {
     let mut files = Vec::new();
-    let mut stack: Vec<std::path::PathBuf> = shared_scenes().into_iter().collect();
+    let mut stack = vec![scenes_dir()];
     while let Some(d) = stack.pop() {
         for e in std::fs::read_dir(&d).unwrap() {
             let p = e.unwrap().path();

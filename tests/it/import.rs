@@ -4,26 +4,14 @@ use crate::common::*;
 use hemirad::scene::{self, load_file, load_slice, ImportLimits, NoExternal, Projection, Scene, SceneError};
 use std::path::Path;
 
-fn load(rel: &str) -> Option<Result<Scene, SceneError>> {
-    let root = shared_scenes()?;
-    Some(load_file(&root.join(rel), &ImportLimits::default()))
-}
-
-macro_rules! shared {
-    ($rel:expr) => {
-        match load($rel) {
-            Some(r) => r,
-            None => {
-                eprintln!("skipped: ../shared/scenes is not present");
-                return;
-            }
-        }
-    };
+/// Imports a file of `tests/scenes` by its path there.
+fn load(rel: &str) -> Result<Scene, SceneError> {
+    load_file(&scenes_dir().join(rel), &ImportLimits::default())
 }
 
 #[test]
 fn primitive_modes_strips_fans_and_skipped_lines() {
-    let s = shared!("MeshPrimitiveModes/glTF/MeshPrimitiveModes.gltf").unwrap();
+    let s = load("MeshPrimitiveModes/glTF/MeshPrimitiveModes.gltf").unwrap();
     // TRIANGLES, TRIANGLE_STRIP and TRIANGLE_FAN expand to 16 triangles; 4 point/line primitives.
     assert_eq!(s.stats.triangles, 16);
     assert_eq!(s.stats.skipped_primitives, 4);
@@ -36,7 +24,7 @@ fn sparse_accessors_substitute_values() {
         "SimpleSparseAccessor/glTF/SimpleSparseAccessor.gltf",
         "SimpleSparseAccessor/glTF-Embedded/SimpleSparseAccessor.gltf",
     ] {
-        let s = shared!(rel).unwrap();
+        let s = load(rel).unwrap();
         assert_eq!(s.stats.triangles, 12);
         // The dense base is a 1 unit high strip; three sparse values lift vertices to y = 2, 3, 4.
         assert!((s.bounds().max.y - 4.0).abs() < 1e-6, "{:?}", s.bounds());
@@ -56,7 +44,7 @@ fn signed_volume(s: &hemirad::scene::Surface) -> f64 {
 
 #[test]
 fn mirroring_transforms_keep_triangles_facing_out() {
-    let s = shared!("NegativeScaleTest/glTF/NegativeScaleTest.gltf").unwrap();
+    let s = load("NegativeScaleTest/glTF/NegativeScaleTest.gltf").unwrap();
     // Meshes 5, 6, 7 are closed and each is instanced once with scale +1 and once with −1.
     for mesh in [5usize, 6, 7] {
         let vols: Vec<f64> = s
@@ -78,7 +66,7 @@ fn mirroring_transforms_keep_triangles_facing_out() {
 
 #[test]
 fn node_matrices_materials_cameras_and_scenes() {
-    let b = shared!("Box/glTF-Binary/Box.glb").unwrap();
+    let b = load("Box/glTF-Binary/Box.glb").unwrap();
     assert_eq!(b.stats.triangles, 12);
     assert_eq!(b.materials.len(), 1);
     assert!((b.materials[0].reflectance.r - 0.8).abs() < 1e-6 && b.materials[0].reflectance.g == 0.0);
@@ -86,25 +74,25 @@ fn node_matrices_materials_cameras_and_scenes() {
     let bb = b.bounds();
     assert!((bb.max - bb.min - glam::DVec3::ONE).abs().max_element() < 1e-5, "{bb:?}");
 
-    let c = shared!("Cameras/glTF/Cameras.gltf").unwrap();
+    let c = load("Cameras/glTF/Cameras.gltf").unwrap();
     assert_eq!(c.cameras.len(), 2);
     assert!(matches!(c.view(None).unwrap().projection, Projection::Perspective { .. }));
     assert!(c.cameras.iter().any(|k| matches!(k.projection, Projection::Orthographic { .. })));
     assert!(matches!(c.view(Some(7)), Err(SceneError::NoSuchCamera { index: 7, count: 2 })));
 
-    let m = shared!("MultipleScenes/glTF/MultipleScenes.gltf").unwrap();
+    let m = load("MultipleScenes/glTF/MultipleScenes.gltf").unwrap();
     assert_eq!(m.stats.triangles, 2, "the default scene (1) is the square");
 
-    let t = shared!("TriangleWithoutIndices/glTF/TriangleWithoutIndices.gltf").unwrap();
+    let t = load("TriangleWithoutIndices/glTF/TriangleWithoutIndices.gltf").unwrap();
     assert_eq!(t.stats.triangles, 1);
 
-    let spaces = shared!("Box With Spaces/glTF/Box With Spaces.gltf").unwrap();
+    let spaces = load("Box With Spaces/glTF/Box With Spaces.gltf").unwrap();
     assert_eq!(spaces.stats.triangles, 12);
 }
 
 #[test]
 fn emissive_strength_scales_emission() {
-    let s = shared!("EmissiveStrengthTest/glTF-Binary/EmissiveStrengthTest.glb").unwrap();
+    let s = load("EmissiveStrengthTest/glTF-Binary/EmissiveStrengthTest.glb").unwrap();
     let mut strengths: Vec<f64> = s.materials.iter().filter(|m| m.is_emitter()).map(|m| m.emission.0.g / 0.5).collect();
     strengths.sort_by(f64::total_cmp);
     let want = [1.0, 2.0, 4.0, 8.0, 16.0];
@@ -112,32 +100,29 @@ fn emissive_strength_scales_emission() {
     for (g, w) in strengths.iter().zip(want) {
         assert!((g - w).abs() < 1e-5, "{strengths:?}");
     }
-    let c = shared!("CornellBox/CornellBox.glb").unwrap();
-    assert!(c.materials.iter().any(|m| (m.emission.0.r - 100.0).abs() < 1e-3 && m.double_sided));
+    // A strength far above 1 on a double-sided emitter, as Blender writes a lamp panel.
+    let lamp = Obj { emission: [1.0; 3], strength: Some(100.0), double_sided: true, ..quad_obj("lamp", 0.0) };
+    let s =
+        load_slice(gltf_json(&[lamp], None).as_bytes(), &NoExternal, "lamp.gltf", &ImportLimits::default()).unwrap();
+    assert!((s.materials[0].emission.0.r - 100.0).abs() < 1e-9 && s.materials[0].double_sided);
 }
 
 #[test]
 fn a_missing_buffer_file_is_named() {
-    let e = shared!("Sponza/glTF/Sponza.gltf").unwrap_err().to_string();
-    assert!(e.contains("Sponza.bin"), "{e}");
+    // A real .gltf whose .bin did not come along.
+    let dir = tempfile::tempdir().unwrap();
+    std::fs::copy(scenes_dir().join("Box/glTF/Box.gltf"), dir.path().join("Box.gltf")).unwrap();
+    let e = load_file(&dir.path().join("Box.gltf"), &ImportLimits::default()).unwrap_err().to_string();
+    assert!(e.contains("Box0.bin"), "{e}");
 }
 
 #[test]
-fn every_shared_scene_loads_or_is_refused_clearly() {
-    if shared_scenes().is_none() {
-        return;
-    }
-    let files = shared_scene_files();
-    assert!(files.len() > 30);
+fn every_real_scene_loads() {
+    let files = scene_files();
+    assert_eq!(files.len(), SCENE_FILES, "{files:?}");
     for f in files {
-        match load_file(&f, &ImportLimits::default()) {
-            Ok(s) => assert!(s.stats.triangles > 0 || !s.warnings.is_empty(), "{}", f.display()),
-            Err(e) => {
-                let msg = e.to_string();
-                println!("{}: refused: {msg}", f.display());
-                assert!(f.to_string_lossy().contains("Sponza"), "unexpected refusal of {}: {msg}", f.display());
-            }
-        }
+        let s = load_file(&f, &ImportLimits::default()).unwrap_or_else(|e| panic!("{}: {e}", f.display()));
+        assert!(s.stats.triangles > 0 || !s.warnings.is_empty(), "{}", f.display());
     }
 }
 
@@ -248,10 +233,7 @@ fn gltf_index_patch() -> String {
 
 #[test]
 fn truncated_glb_is_refused() {
-    let glb = match shared_scenes() {
-        Some(r) => std::fs::read(r.join("Box/glTF-Binary/Box.glb")).unwrap(),
-        None => return,
-    };
+    let glb = std::fs::read(scenes_dir().join("Box/glTF-Binary/Box.glb")).unwrap();
     for cut in [glb.len() - 1, glb.len() / 2, 20, 12, 4] {
         let e = load_slice(&glb[..cut], &NoExternal, "Box.glb", &ImportLimits::default()).unwrap_err();
         assert!(matches!(e, SceneError::Parse { .. } | SceneError::Buffer { .. }), "cut {cut}: {e}");

@@ -1,17 +1,14 @@
-//! Every real scene beside the project loads, solves and renders — or is refused with a reason.
+//! Every real scene in `tests/scenes` loads, solves and renders.
 
-use crate::common::{shared_scene_files, shared_scenes};
+use crate::common::{scene_files, SCENE_FILES};
 use hemirad::pipeline::{self, Caps, JobSettings};
 use hemirad::scene::{load_file, ImportLimits};
 use hemirad::solver::{CancelToken, Quiet, Solver};
 
 #[test]
-fn every_shared_scene_solves_and_renders() {
-    if shared_scenes().is_none() {
-        eprintln!("skipped: ../shared/scenes is not present");
-        return;
-    }
-    let files = shared_scene_files();
+fn every_real_scene_solves_and_renders() {
+    let files = scene_files();
+    assert_eq!(files.len(), SCENE_FILES, "{files:?}");
     // Small settings: this checks every file end to end, not image quality.
     let settings = JobSettings {
         elements: 1500,
@@ -22,20 +19,8 @@ fn every_shared_scene_solves_and_renders() {
         time_limit: Some(2.0),
         ..JobSettings::default()
     };
-    let mut solved = 0;
     for f in &files {
-        let scene = match load_file(f, &ImportLimits::default()) {
-            Ok(s) => s,
-            Err(e) => {
-                // The collection's one incomplete scene: its buffer is not in the snapshot.
-                assert!(
-                    f.to_string_lossy().contains("Sponza") && e.to_string().contains("Sponza.bin"),
-                    "{}: {e}",
-                    f.display()
-                );
-                continue;
-            }
-        };
+        let scene = load_file(f, &ImportLimits::default()).unwrap_or_else(|e| panic!("{}: {e}", f.display()));
         let big = scene.stats.triangles > 200_000;
         let p = pipeline::prepare(scene, &settings, &Caps::default(), 0.0)
             .unwrap_or_else(|e| panic!("{}: {e}", f.display()));
@@ -61,7 +46,5 @@ fn every_shared_scene_solves_and_renders() {
             stop.as_str(),
             if big { " (big)" } else { "" }
         );
-        solved += 1;
     }
-    assert!(solved >= 35, "only {solved} scenes solved");
 }
