@@ -737,10 +737,10 @@ pub fn solve_with(scene: &Scene, mesh: &Mesh, settings: &Settings) -> Reference 
             let m = mesh.surfaces.get(e.surface as usize).and_then(|s| scene.materials.get(s.material));
             match m {
                 Some(m) => (
-                    if m.textures.emissive.is_some() { e.emission } else { m.emission.0 * PI },
+                    if m.textures.emissive.is_some() { e.emission.0 } else { m.emission.0 * PI },
                     if m.textures.base_color.is_some() { e.reflectance } else { m.reflectance },
                 ),
-                None => (e.emission, e.reflectance),
+                None => (e.emission.0, e.reflectance),
             }
         })
         .unzip();

@@ -3,8 +3,10 @@
 //! These are internal types; the JSON the API shows is built from them in [`super::wire`], so the
 //! wire format can stay put while these change.
 
-use crate::color::Rgb;
-use crate::pipeline::JobSettings;
+use crate::color::{Irradiance, Radiosity};
+use crate::model::Model;
+use crate::output::Format;
+use crate::settings::Settings;
 use crate::solver::{Energy, Progress, StopReason};
 use axum::body::Bytes;
 use std::sync::Arc;
@@ -87,6 +89,7 @@ impl JobState {
             StopReason::Converged => JobState::Converged,
             StopReason::MaxShots | StopReason::TimeLimit => JobState::Stopped,
             StopReason::Cancelled => JobState::Cancelled,
+            StopReason::NotFinite => JobState::Failed,
         }
     }
 }
@@ -112,8 +115,8 @@ impl SceneSummary {
         SceneSummary {
             file: file.to_owned(),
             triangles: prepared.triangles,
-            elements: prepared.mesh.elements.len(),
-            patches: prepared.mesh.patches.len(),
+            elements: prepared.model.mesh.elements.len(),
+            patches: prepared.model.mesh.patches.len(),
             emitters: prepared.emitters,
             cameras: prepared.cameras,
             width: prepared.width,
@@ -130,11 +133,14 @@ pub type Fingerprint = [u8; 32];
 #[derive(Clone, Debug)]
 pub struct JobRecord {
     pub id: JobId,
-    /// Bumped by the store on every change; the job's `ETag`.
+    /// Bumped by the store on every change: the job's `ETag` and its event ids. It never names two
+    /// versions of a job, even across restarts: an attempt's revisions count up from
+    /// [`attempt_base`]`(attempt)`, and a job started over after a restart moves to the next
+    /// attempt's range (its progress revisions of the last attempt were never written down).
     pub revision: u64,
     pub state: JobState,
     /// The settings in force (defaults and server limits applied).
-    pub settings: JobSettings,
+    pub settings: Settings,
     pub scene: SceneSummary,
     pub created: SystemTime,
     pub started: Option<SystemTime>,
@@ -158,8 +164,66 @@ pub struct JobRecord {
     pub attempt: u32,
 }
 
+/// The first revision of attempt `attempt`: attempts get 2³² revisions each (at a few changes a
+/// second, centuries).
+pub fn attempt_base(attempt: u32) -> u64 {
+    u64::from(attempt) << 32
+}
+
+/// Why a job that a server stopped for shutdown, and that no store keeps for later, ended.
+pub const SHUTDOWN_REASON: &str = "the server shut down";
+
+/// A change of a job's state, as every store applies it ([`JobRecord::apply`]).
+#[derive(Clone, Debug, PartialEq)]
+pub enum Transition {
+    /// A worker took the job.
+    Start { at: SystemTime },
+    /// The job reached a terminal state; its results (if it has any) were stored first.
+    Finish { state: JobState, stop: Option<StopReason>, reason: Option<String>, at: SystemTime },
+    /// The server stopped running the job before it finished (shutdown) and gives it back to the
+    /// queue, for the next start or another worker.
+    Release,
+}
+
 impl JobRecord {
-    pub fn new(settings: JobSettings, scene: SceneSummary, retention: Duration) -> Self {
+    /// Applies `t` (the store bumps the revision).
+    pub fn apply(&mut self, t: &Transition) {
+        match t {
+            Transition::Start { at } => {
+                self.state = JobState::Running;
+                self.started = Some(*at);
+            }
+            Transition::Finish { state, stop, reason, at } => {
+                self.state = *state;
+                self.stop = *stop;
+                self.reason = reason.clone();
+                self.finished = Some(*at);
+                self.expires = Some(*at + self.retention);
+            }
+            Transition::Release => self.start_over(),
+        }
+    }
+
+    /// Back to the queue, as submitted: solves are deterministic, so a job run again from its
+    /// scene converges to the same result.
+    fn start_over(&mut self) {
+        self.state = JobState::Queued;
+        self.started = None;
+        self.progress =
+            Progress { shots: 0, unshot_fraction: 1.0, elapsed: Duration::ZERO, elements: self.scene.elements };
+        self.snapshot = 0;
+        self.stop = None;
+        self.reason = None;
+    }
+
+    /// A job a previous process left unfinished, queued again as its next attempt.
+    pub fn restart(&mut self) {
+        self.start_over();
+        self.attempt += 1;
+        self.revision = self.revision.max(attempt_base(self.attempt));
+    }
+
+    pub fn new(settings: Settings, scene: SceneSummary, retention: Duration) -> Self {
         let elements = scene.elements;
         JobRecord {
             id: JobId::new(),
@@ -185,21 +249,60 @@ impl JobRecord {
 
 /// One published state of a solve: what images and reports of that moment are made from. Immutable
 /// once published; shared by `Arc`, so readers never hold anything the solver needs.
-#[derive(Clone, Debug)]
+#[derive(Clone)]
 pub struct Snapshot {
+    /// The model the values belong to (adaptive meshing moves to refined ones as it goes).
+    pub model: Arc<Model>,
+    pub values: SnapshotValues,
+}
+
+/// A snapshot's numbers, without the model: what persistence keeps of a finished job.
+#[derive(Clone, Debug)]
+pub struct SnapshotValues {
     /// 1 for the first snapshot of a job, then one more per snapshot.
     pub version: u64,
     /// Per element: radiosity plus the ambient term, W/m² (what images show).
-    pub display: Vec<Rgb>,
+    pub display: Vec<Radiosity>,
     /// Per element: the solved radiosity alone, W/m² (what reports show).
-    pub radiosity: Vec<Rgb>,
+    pub radiosity: Vec<Radiosity>,
     pub progress: Progress,
     pub energy: Energy,
     /// Irradiance of the ambient term, W/m².
-    pub ambient: Rgb,
+    pub ambient: Irradiance,
     pub max_row_sum: f64,
     /// Set on the last snapshot of a solve.
     pub stop: Option<StopReason>,
+}
+
+impl SnapshotValues {
+    /// The values as a snapshot of `model`, which must have one element per value (a kept
+    /// snapshot joined with its model rebuilt after a restart).
+    pub fn of(self, model: Arc<Model>) -> Result<Snapshot, String> {
+        let elements = model.mesh.elements.len();
+        if self.display.len() != elements || self.radiosity.len() != elements {
+            return Err(format!(
+                "the kept snapshot holds {} element values, and the rebuilt scene has {elements} elements",
+                self.display.len()
+            ));
+        }
+        Ok(Snapshot { model, values: self })
+    }
+}
+
+impl std::ops::Deref for Snapshot {
+    type Target = SnapshotValues;
+    fn deref(&self) -> &SnapshotValues {
+        &self.values
+    }
+}
+
+impl std::fmt::Debug for Snapshot {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Snapshot")
+            .field("elements", &self.model.mesh.elements.len())
+            .field("values", &self.values)
+            .finish()
+    }
 }
 
 /// How a submission's body was sent.
@@ -236,32 +339,10 @@ impl Source {
     }
 }
 
-/// What a finished job leaves: its final snapshot and the default view of it as served.
+/// What a finished job leaves: its final snapshot and the default view of it in every format, as
+/// served.
 #[derive(Clone, Debug)]
 pub struct Results {
     pub snapshot: Arc<Snapshot>,
-    pub png: Bytes,
-    pub exr: Bytes,
-    pub report: Bytes,
-}
-
-/// One of a finished job's stored outputs.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
-pub enum ResultKind {
-    Png,
-    Exr,
-    Report,
-}
-
-impl ResultKind {
-    pub const ALL: [ResultKind; 3] = [ResultKind::Png, ResultKind::Exr, ResultKind::Report];
-
-    /// Its file name in a job's folder.
-    pub fn file_name(self) -> &'static str {
-        match self {
-            ResultKind::Png => "image.png",
-            ResultKind::Exr => "image.exr",
-            ResultKind::Report => "report.json",
-        }
-    }
+    pub files: Vec<(Format, Bytes)>,
 }

@@ -2,6 +2,7 @@
 
 mod analytic;
 mod bombs;
+mod cancel;
 mod cli;
 mod closed;
 mod common;
@@ -20,3 +21,4 @@ mod server_durable;
 mod server_faults;
 mod server_load;
 mod server_process;
+mod settings;

@@ -1,25 +1,58 @@
-//! `hemirad bench`: speed against error over hemicube resolution, element budget and stopping
+//! `hemirad-bench`: speed against error over hemicube resolution, element budget and stopping
 //! threshold, with errors from independent answers (see `hemirad::bench`), plus how the cost of a
 //! shot and the memory grow with the element count. Writes a table (stdout), `bench.csv` and
-//! `bench.png` (time against error).
+//! `bench.png` (time against error). Run as `cargo run --release --bin hemirad-bench -- [--quick]`.
+//!
+//! A binary of its own so that the service does not carry the measuring apparatus: the counting
+//! allocator below and the plotting crates are linked here and nowhere else.
 
 use anyhow::{Context, Result};
-use clap::Args;
+use clap::Parser;
 use hemirad::bench::{self, analytic_errors, Case, CaseScene, Errors, Run};
+use hemirad::cancel::CancelToken;
 use hemirad::color::Rgb;
+use hemirad::formfactor::FormFactors;
 use hemirad::metrics::{relative_l2, unlit_pixels};
 use hemirad::output::decode_exr;
-use hemirad::pipeline::{self, Caps, JobSettings};
+use hemirad::pipeline;
 use hemirad::render::LinearImage;
 use hemirad::scene::Scene;
-use hemirad::solver::FormFactors;
+use hemirad::settings::{Caps, Settings};
+use peak_alloc::PeakAlloc;
 use std::collections::HashMap;
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-#[derive(Args)]
-pub struct BenchArgs {
+/// Counts heap bytes (two relaxed atomics per allocation; the hot loops do not allocate) so that
+/// each run's peak memory can be reported.
+#[global_allocator]
+static PEAK: PeakAlloc = PeakAlloc;
+
+/// Heap bytes in use now and the peak since the last call; starts a new peak window.
+fn heap() -> (usize, usize) {
+    let out = (PEAK.current_usage(), PEAK.peak_usage());
+    PEAK.reset_peak_usage();
+    out
+}
+
+fn main() -> std::process::ExitCode {
+    match run(BenchArgs::parse()) {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}
+
+#[derive(Parser)]
+#[command(
+    name = "hemirad-bench",
+    version,
+    about = "Speed against error: sweep settings over analytic scenes and the Cornell box"
+)]
+struct BenchArgs {
     /// A short run (about a minute) instead of the full sweep.
     #[arg(long)]
     quick: bool,
@@ -124,7 +157,7 @@ fn opt(v: Option<f64>, scale: f64, digits: usize) -> String {
     v.map_or_else(|| "-".into(), |x| format!("{:.*}", digits, x * scale))
 }
 
-pub fn run(args: BenchArgs, peak: &dyn Fn() -> (usize, usize)) -> Result<()> {
+fn run(args: BenchArgs) -> Result<()> {
     std::fs::create_dir_all(&args.out).with_context(|| format!("cannot create {}", args.out.display()))?;
     let ref_dir = args
         .reference_images
@@ -142,16 +175,16 @@ pub fn run(args: BenchArgs, peak: &dyn Fn() -> (usize, usize)) -> Result<()> {
 
     for case in &cases {
         let scene = scenes.entry(case.scene).or_insert_with(|| case.scene.build());
-        let (base, _) = peak();
+        let (base, _) = heap();
         let r = bench::run(case, scene);
-        let (_, top) = peak();
+        let (_, top) = heap();
         let peak_bytes = top.saturating_sub(base);
         // The reference solve for this mesh, once per mesh.
-        let reference = if case.scene == CaseScene::Cornell && r.mesh.elements.len() <= args.reference_limit {
+        let reference = if case.scene == CaseScene::Cornell && r.model.mesh.elements.len() <= args.reference_limit {
             let key = (case.elements, case.patch_elements);
             if let std::collections::hash_map::Entry::Vacant(v) = references.entry(key) {
-                eprintln!("reference solve on {} elements...", r.mesh.elements.len());
-                let sol = hemirad::reference::solve(scene, &r.mesh);
+                eprintln!("reference solve on {} elements...", r.model.mesh.elements.len());
+                let sol = hemirad::reference::solve(scene, &r.model.mesh);
                 eprintln!("  {:.1} s, {} form factors, {} Gauss–Seidel sweeps", sol.seconds, sol.pairs, sol.sweeps);
                 v.insert((sol.radiosity, sol.seconds));
             }
@@ -163,7 +196,7 @@ pub fn run(args: BenchArgs, peak: &dyn Fn() -> (usize, usize)) -> Result<()> {
         eprintln!(
             "{} {} elements R {} → {} shots, {:.2} s",
             case.scene.name(),
-            r.mesh.elements.len(),
+            r.model.mesh.elements.len(),
             case.hemicube,
             r.shots,
             r.solve_seconds
@@ -185,14 +218,14 @@ pub fn run(args: BenchArgs, peak: &dyn Fn() -> (usize, usize)) -> Result<()> {
             form_factors: FormFactors::Hybrid,
             overshoot: None,
         };
-        let (base, _) = peak();
+        let (base, _) = heap();
         let r = bench::run(&case, &cornell);
-        let (_, top) = peak();
+        let (_, top) = heap();
         let per_shot = r.solve_seconds / r.shots.max(1) as f64;
-        scale_rows.push((r.mesh.elements.len(), per_shot, top.saturating_sub(base)));
+        scale_rows.push((r.model.mesh.elements.len(), per_shot, top.saturating_sub(base)));
         eprintln!(
             "scaling: {} elements, {:.3} ms per shot, {:.1} MB",
-            r.mesh.elements.len(),
+            r.model.mesh.elements.len(),
             per_shot * 1e3,
             mb(top - base)
         );
@@ -232,35 +265,36 @@ fn rows_for(
     let (to_1e2, to_1e3) = (to(1e-2), to(1e-3));
     // Images are rendered only for the Cornell box at the reference's size.
     let prepared = (case.scene == CaseScene::Cornell && traced.is_some()).then(|| {
-        let settings = JobSettings {
+        let settings = Settings {
             width: Some(256),
             height: Some(256),
             elements: case.elements,
             patch_elements: case.patch_elements,
-            ..JobSettings::default()
+            ..Settings::default()
         };
-        pipeline::prepare(scene.clone(), &settings, &Caps::default(), 0.0)
+        pipeline::prepare(scene.clone(), &settings, &Caps::default(), 0.0, &CancelToken::new())
     });
     r.checkpoints
         .iter()
         .map(|c| {
-            let mut errors = analytic_errors(case.scene, &r.mesh, &c.radiosity);
+            let mut errors = analytic_errors(case.scene, &r.model.mesh, &c.radiosity);
             if let Some(reference) = reference {
-                errors.element = Some(hemirad::reference::element_error(&r.mesh, &c.radiosity, reference));
-                errors.surface = Some(hemirad::reference::surface_error(&r.mesh, &c.radiosity, reference));
+                let b: Vec<Rgb> = c.radiosity.iter().map(|v| v.0).collect();
+                errors.element = Some(hemirad::reference::element_error(&r.model.mesh, &b, reference));
+                errors.surface = Some(hemirad::reference::surface_error(&r.model.mesh, &b, reference));
             }
             if let (Some(Ok(p)), Some(t)) = (&prepared, traced) {
                 // Same scene and budget give the same mesh, so the radiosity indexes it directly.
-                if p.mesh.elements.len() == r.mesh.elements.len() {
-                    let img = p.render(&c.radiosity, None);
+                if p.model.mesh.elements.len() == r.model.mesh.elements.len() {
+                    let img = p.render(&r.model, &c.radiosity, None);
                     errors.image_all = relative_l2(&img, &t.image, None).ok();
                     errors.image_unlit = relative_l2(&img, &t.image, Some(&t.unlit)).ok();
                 }
             }
             Row {
                 case: *case,
-                elements: r.mesh.elements.len(),
-                patches: r.mesh.patches.len(),
+                elements: r.model.mesh.elements.len(),
+                patches: r.model.mesh.patches.len(),
                 unshot: c.unshot,
                 shots: c.shots,
                 seconds: c.seconds,
