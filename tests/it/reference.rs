@@ -65,6 +65,10 @@ fn adaptive_meshing_matches_the_uniform_error_with_a_third_of_the_elements() {
 /// The progressive solver at its defaults against the independent reference solver
 /// (`hemirad::reference`: quadrature kernels, brute-force rays against the scene's own triangles,
 /// Gauss–Seidel) on the same mesh of the Cornell box: element radiosity, area-weighted relative RMS.
+/// Planted in the solver and seen to fail it: emission without the π of `B = πL` (68 %), every
+/// bounce scaled by 0.9 (2.4 %). Not caught: shadow rays of the hybrid's near field that always
+/// come out clear (0.315 %): the hybrid scales each row to the hemicube's total, and the box has
+/// few occluders within the near field of a patch.
 #[test]
 fn the_progressive_solver_matches_the_reference_solver() {
     let scene = load_slice(hemirad::DEFAULT_SCENE, &NoExternal, "cornell.gltf", &ImportLimits::default()).unwrap();
