@@ -184,7 +184,7 @@ fn run(args: BenchArgs) -> Result<()> {
             let key = (case.elements, case.patch_elements);
             if let std::collections::hash_map::Entry::Vacant(v) = references.entry(key) {
                 eprintln!("reference solve on {} elements...", r.model.mesh.elements.len());
-                let sol = hemirad::reference::solve(&r.model.mesh);
+                let sol = hemirad::reference::solve(scene, &r.model.mesh);
                 eprintln!("  {:.1} s, {} form factors, {} Gauss–Seidel sweeps", sol.seconds, sol.pairs, sol.sweeps);
                 v.insert((sol.radiosity, sol.seconds));
             }

@@ -1,10 +1,13 @@
 //! The default and the adaptive settings against a converged path-traced image of the same scene and camera
-//! (`tests/pathtrace/`: Mitsuba 3, 16 384 samples per pixel, box-filtered pixels).
+//! (`tests/pathtrace/`: Mitsuba 3, 16 384 samples per pixel, box-filtered pixels), and the element
+//! radiosity against the independent reference solver.
 
 use hemirad::cancel::CancelToken;
+use hemirad::color::Rgb;
 use hemirad::metrics::{relative_l2, unlit_pixels};
 use hemirad::output::decode_exr;
 use hemirad::pipeline;
+use hemirad::reference::element_error;
 use hemirad::scene::{load_slice, ImportLimits, NoExternal};
 use hemirad::settings::{Caps, Settings};
 use hemirad::solver::Quiet;
@@ -57,4 +60,33 @@ fn adaptive_meshing_matches_the_uniform_error_with_a_third_of_the_elements() {
     // Measured here: 4 913 elements, 1.50 % against the uniform mesh's 1.50 % (seeds 1 and 2 on
     // the command line: 1.47 % and 1.46 %).
     assert!(adaptive < uniform * 1.02, "adaptive {adaptive} against uniform {uniform}");
+}
+
+/// The progressive solver at its defaults against the independent reference solver
+/// (`hemirad::reference`: quadrature kernels, brute-force rays against the scene's own triangles,
+/// Gauss–Seidel) on the same mesh of the Cornell box: element radiosity, area-weighted relative RMS.
+/// Planted in the solver and seen to fail it: emission without the π of `B = πL` (68 %), every
+/// bounce scaled by 0.9 (2.4 %). Not caught: shadow rays of the hybrid's near field that always
+/// come out clear (0.315 %): the hybrid scales each row to the hemicube's total, and the box has
+/// few occluders within the near field of a patch.
+#[test]
+fn the_progressive_solver_matches_the_reference_solver() {
+    let scene = load_slice(hemirad::DEFAULT_SCENE, &NoExternal, "cornell.gltf", &ImportLimits::default()).unwrap();
+    let settings = Settings { elements: 2000, ..Settings::default() };
+    let prepared = pipeline::prepare(scene.clone(), &settings, &Caps::default(), 0.0, &CancelToken::new()).unwrap();
+    let solved = pipeline::solve(&prepared, &CancelToken::new(), &mut Quiet);
+    let mesh = &solved.model.mesh;
+    let b: Vec<Rgb> = solved.display.iter().map(|v| v.0).collect();
+    let reference = hemirad::reference::solve(&scene, mesh);
+    let error = element_error(mesh, &b, &reference.radiosity);
+    println!(
+        "Cornell box, {} elements: element error {:.3} % against the reference ({:.1} s, {} rays)",
+        mesh.elements.len(),
+        100.0 * error,
+        reference.seconds,
+        reference.rays
+    );
+    // Measured 0.309 % (`cargo test --test it progressive_solver_matches -- --nocapture`); the
+    // reference's own error here is about 0.02 % (`reference::tests::the_reference_solver_converges`).
+    assert!(error < 0.007, "element error {error}");
 }
