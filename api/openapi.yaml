@@ -45,6 +45,7 @@ paths:
         - {name: supersample, in: query, schema: {$ref: '#/components/schemas/SettingsInput/properties/supersample'}}
         - {name: exposure, in: query, schema: {$ref: '#/components/schemas/SettingsInput/properties/exposure'}}
         - {name: tonemap, in: query, schema: {$ref: '#/components/schemas/SettingsInput/properties/tonemap'}}
+        - {name: bake, in: query, schema: {$ref: '#/components/schemas/SettingsInput/properties/bake'}}
         - {name: seed, in: query, schema: {$ref: '#/components/schemas/SettingsInput/properties/seed'}}
         - {name: fixed_hemicube, in: query, schema: {$ref: '#/components/schemas/SettingsInput/properties/fixed_hemicube'}}
         - {name: overshoot, in: query, schema: {$ref: '#/components/schemas/SettingsInput/properties/overshoot'}}
@@ -241,6 +242,33 @@ paths:
           content:
             application/json:
               schema: {$ref: '#/components/schemas/Report'}
+        '304': {$ref: '#/components/responses/NotModified'}
+        '404': {$ref: '#/components/responses/Problem'}
+        '409': {$ref: '#/components/responses/Problem'}
+  /v1/jobs/{id}/scene.glb:
+    parameters:
+      - $ref: '#/components/parameters/id'
+    get:
+      operationId: getSceneGlb
+      summary: The latest snapshot as baked binary glTF (the solved mesh with its light in COLOR_0)
+      description: |
+        While running, the latest snapshot; once done, the final one. The solved mesh as the
+        camera render shows it: one primitive per input material with `POSITION`, `NORMAL`, the
+        input's `TEXCOORD_n` and `COLOR_0` (linear float RGB, the job's `bake` mode), the input's
+        node, mesh and material names, cameras and punctual lights. Light values are in one unit
+        per file; `asset.extras.hemirad` gives it (`radiance_scale`, W·m⁻²·sr⁻¹ per unit) with the
+        PNG's `exposure`, `tonemap` and `camera`, so radiometric values are recoverable and a viewer
+        can show the file as the PNG looks.
+      parameters:
+        - $ref: '#/components/parameters/IfNoneMatch'
+      responses:
+        '200':
+          description: The baked scene
+          headers:
+            ETag: {$ref: '#/components/headers/ETag'}
+          content:
+            model/gltf-binary:
+              schema: {type: string, contentMediaType: model/gltf-binary}
         '304': {$ref: '#/components/responses/NotModified'}
         '404': {$ref: '#/components/responses/Problem'}
         '409': {$ref: '#/components/responses/Problem'}
@@ -471,6 +499,10 @@ components:
           enum: [aces, reinhard, clamp]
           default: aces
           description: 'PNG tone curve.'
+        bake:
+          type: string
+          enum: [radiance, irradiance]
+          description: 'Baked glTF''s vertex colours: `radiance` (unlit white materials) or `irradiance` (radiance over the reflectance; materials keep their base-colour texture); default irradiance for materials with a base-colour texture, radiance for the rest.'
         seed:
           type: integer
           minimum: 0
@@ -511,7 +543,7 @@ components:
     Settings:
       type: object
       description: The settings in force, defaults and server limits applied (`null` where a setting follows from others).
-      required: [width, height, elements, patch_elements, hemicube, threshold, max_shots, time_limit, camera, supersample, exposure, tonemap, seed, fixed_hemicube, overshoot, adaptive, form_factors, weak_shot, strong_shot]
+      required: [width, height, elements, patch_elements, hemicube, threshold, max_shots, time_limit, camera, supersample, exposure, tonemap, bake, seed, fixed_hemicube, overshoot, adaptive, form_factors, weak_shot, strong_shot]
       properties:
         width:
           type: [integer, 'null']
@@ -578,6 +610,10 @@ components:
           enum: [aces, reinhard, clamp]
           default: aces
           description: 'PNG tone curve.'
+        bake:
+          type: [string, 'null']
+          enum: [radiance, irradiance, null]
+          description: 'Baked glTF''s vertex colours: `radiance` (unlit white materials) or `irradiance` (radiance over the reflectance; materials keep their base-colour texture); default irradiance for materials with a base-colour texture, radiance for the rest.'
         seed:
           type: integer
           minimum: 0
@@ -651,12 +687,13 @@ components:
       additionalProperties: false
     Links:
       type: object
-      required: [self, image_png, image_exr, report, events, cancel]
+      required: [self, image_png, image_exr, report, scene_glb, events, cancel]
       properties:
         self: {type: string}
         image_png: {type: string}
         image_exr: {type: string}
         report: {type: string}
+        scene_glb: {type: string}
         events: {type: string}
         cancel: {type: string}
       additionalProperties: false

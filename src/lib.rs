@@ -28,6 +28,7 @@
 pub mod accel;
 pub mod adaptive;
 pub mod analytic;
+pub mod bake;
 pub mod bench;
 pub mod cancel;
 pub mod color;

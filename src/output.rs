@@ -31,6 +31,8 @@ pub enum OutputError {
     Exr(String),
     #[error("the report could not be encoded: {0}")]
     Report(String),
+    #[error("the scene could not be baked: {0}")]
+    Bake(String),
     #[error("unknown output format {0:?} (use {list})", list = Format::extensions())]
     UnknownFormat(String),
 }
@@ -228,8 +230,18 @@ impl Format {
         displayed: false,
         encode: encode_report,
     });
+    /// The solved mesh as binary glTF ([`crate::bake`]). It records the job's own display (the
+    /// default PNG's exposure), so it takes no view of its own.
+    pub const GLB: Format = Format(&Spec {
+        file_name: "scene.glb",
+        link: "scene_glb",
+        media_type: "model/gltf-binary",
+        sized: false,
+        displayed: false,
+        encode: crate::bake::encode_glb,
+    });
     /// The registry: every format there is.
-    pub const ALL: &'static [Format] = &[Format::PNG, Format::EXR, Format::REPORT];
+    pub const ALL: &'static [Format] = &[Format::PNG, Format::EXR, Format::REPORT, Format::GLB];
 
     /// From a file name's extension.
     pub fn from_path(path: &std::path::Path) -> Result<Format, OutputError> {
@@ -262,7 +274,7 @@ impl Format {
         (self.0.encode)(solved)
     }
 
-    /// ".png, .exr or .json"
+    /// ".png, .exr, .json or .glb"
     fn extensions() -> String {
         let all: Vec<String> = Format::ALL.iter().map(|f| format!(".{}", f.extension())).collect();
         match all.split_last() {
@@ -489,7 +501,7 @@ mod tests {
             );
         }
         let e = Format::from_path(std::path::Path::new("x.tiff")).unwrap_err().to_string();
-        assert!(e.contains("\"tiff\"") && e.contains(".png, .exr or .json"), "{e}");
+        assert!(e.contains("\"tiff\"") && e.contains(".png, .exr, .json or .glb"), "{e}");
     }
 
     #[test]

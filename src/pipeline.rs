@@ -55,6 +55,8 @@ pub struct Prepared {
     pub triangles: usize,
     pub emitters: usize,
     pub cameras: usize,
+    /// The scene's camera instances ([`Scene::cameras`]), for outputs that carry them (the baked glTF).
+    pub scene_cameras: Vec<Camera>,
     pub warnings: Vec<String>,
     pub timings: Timings,
 }
@@ -105,6 +107,7 @@ pub fn prepare(
         triangles: scene.stats.triangles,
         emitters: scene.emitter_count(),
         cameras: scene.cameras.len(),
+        scene_cameras: scene.cameras,
         warnings,
         timings: Timings { import: import_seconds, mesh: mesh_seconds, ..Timings::default() },
         model: Arc::new(model),

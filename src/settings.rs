@@ -7,6 +7,7 @@
 //! has the same name everywhere, and [`Settings::validate`] checks them all against the same
 //! [`Caps`] whichever way they came in. Enums are written by their explicit lower-case names.
 
+use crate::bake::Bake;
 use crate::formfactor::FormFactors;
 use crate::output::{Display, Exposure, ToneMap};
 use crate::scene::Camera;
@@ -68,6 +69,11 @@ pub struct Settings {
     /// PNG tone curve.
     #[arg(long, value_enum, default_value_t = ToneMap::Aces)]
     pub tonemap: ToneMap,
+    /// Baked glTF's vertex colours: `radiance` (unlit white materials) or `irradiance` (radiance over
+    /// the reflectance; materials keep their base-colour texture) [default: irradiance for materials
+    /// with a base-colour texture, radiance for the rest].
+    #[arg(long, value_enum)]
+    pub bake: Option<Bake>,
     /// Seed of the per-shot hemicube rotations and eye positions.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -319,6 +325,7 @@ mod tests {
             supersample: 2,
             exposure: Exposure::Ev(-1.5),
             tonemap: ToneMap::Reinhard,
+            bake: Some(Bake::Irradiance),
             seed: 7,
             fixed_hemicube: true,
             overshoot: Some(1.25),

@@ -2,6 +2,7 @@
 
 use anyhow::{bail, Context, Result};
 use clap::Args;
+use hemirad::bake;
 use hemirad::cancel::CancelToken;
 use hemirad::output::{self, Format};
 use hemirad::pipeline::{self, Timings};
@@ -18,7 +19,8 @@ use std::time::{Duration, Instant};
 pub struct RenderArgs {
     /// A .gltf or .glb file; without one, the built-in Cornell box.
     scene: Option<PathBuf>,
-    /// File to write; the extension picks the format (.png, .exr, .json for the report). Repeatable.
+    /// File to write; the extension picks the format (.png, .exr, .json for the report, .glb for the
+    /// baked scene, or .gltf for it with a .bin of the same name beside it). Repeatable.
     /// Default: <scene name>.png and <scene name>.exr in the current folder.
     #[arg(short, long = "output")]
     outputs: Vec<PathBuf>,
@@ -124,14 +126,23 @@ pub fn run(args: RenderArgs) -> Result<()> {
     let view = output::View { width: prepared.width, height: prepared.height, display: settings.display() };
     let mut frame = output::Frame::new(state, true, &solved.display, view);
     let t = Instant::now();
-    if outputs.iter().any(|(_, f)| f.spec().sized) {
+    if outputs.iter().any(|(_, f)| matches!(f, Target::Format(f) if f.spec().sized)) {
         frame.picture();
     }
     frame.state.timings.render = t.elapsed().as_secs_f64();
     let t = Instant::now();
     let mut encoded = Vec::new();
-    for (path, format) in &outputs {
-        encoded.push((path, format.encode(&frame)?));
+    for (path, target) in &outputs {
+        match target {
+            Target::Format(format) => encoded.push((path.clone(), format.encode(&frame)?)),
+            Target::Gltf => {
+                let bin = path.with_extension("bin");
+                let name = bin.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+                let (json, bytes) = bake::bake(&frame)?.gltf(&name)?;
+                encoded.push((path.clone(), json));
+                encoded.push((bin, bytes));
+            }
+        }
     }
     frame.state.timings.encode = t.elapsed().as_secs_f64();
     for (path, bytes) in &encoded {
@@ -154,8 +165,24 @@ pub fn run(args: RenderArgs) -> Result<()> {
     Ok(())
 }
 
+/// What one `-o` names: a registered output format, or the baked scene as a `.gltf` document and
+/// the `.bin` it refers to (two files, which only the CLI writes; the service serves the `.glb`).
+enum Target {
+    Format(Format),
+    Gltf,
+}
+
+impl Target {
+    fn of(path: &Path) -> Result<Target> {
+        if path.extension().is_some_and(|e| e.eq_ignore_ascii_case("gltf")) {
+            return Ok(Target::Gltf);
+        }
+        Format::from_path(path).map(Target::Format).with_context(|| format!("output {} (or .gltf)", path.display()))
+    }
+}
+
 /// The files to write with their formats: the ones given, else `<scene>.png` and `<scene>.exr`.
-fn output_paths(args: &RenderArgs) -> Result<Vec<(PathBuf, Format)>> {
+fn output_paths(args: &RenderArgs) -> Result<Vec<(PathBuf, Target)>> {
     let paths = if args.outputs.is_empty() {
         let stem = match &args.scene {
             Some(p) => p.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_else(|| "render".into()),
@@ -165,8 +192,5 @@ fn output_paths(args: &RenderArgs) -> Result<Vec<(PathBuf, Format)>> {
     } else {
         args.outputs.clone()
     };
-    paths
-        .into_iter()
-        .map(|p| Format::from_path(&p).map(|f| (p.clone(), f)).with_context(|| format!("output {}", p.display())))
-        .collect()
+    paths.into_iter().map(|p| Target::of(&p).map(|t| (p, t))).collect()
 }

@@ -313,6 +313,11 @@ impl Mesh {
         )
     }
 
+    /// The scene's textures, which [`Material::textures`] index.
+    pub fn textures(&self) -> &[Texture] {
+        &self.textures
+    }
+
     /// Total area of all elements (both sides of double-sided faces), m².
     pub fn element_area(&self) -> f64 {
         self.elements.iter().map(|e| e.area).sum()

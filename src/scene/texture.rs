@@ -38,6 +38,9 @@ pub struct Texture {
     pub width: u32,
     pub height: u32,
     pub texels: Vec<[u8; 4]>,
+    /// The PNG or JPEG bytes it was decoded from (shared between clones), so a baked glTF can
+    /// carry the image as it came; `None` for a texture made in code.
+    pub encoded: Option<std::sync::Arc<[u8]>>,
 }
 
 /// How a material uses a texture.
@@ -109,7 +112,7 @@ impl Texture {
         let img = reader.decode().map_err(|e| format!("cannot decode the image: {e}"))?.to_rgba8();
         let (width, height) = img.dimensions();
         let texels = img.pixels().map(|p| p.0).collect();
-        Ok(Texture { width, height, texels })
+        Ok(Texture { width, height, texels, encoded: Some(bytes.into()) })
     }
 
     /// Bilinear, linear-space RGB at texture coordinates `uv` (glTF: (0, 0) is the top left).
@@ -170,7 +173,7 @@ mod tests {
 
     fn checker() -> Texture {
         // 2 × 2: white, black / black, white (sRGB codes).
-        Texture { width: 2, height: 2, texels: vec![[255; 4], [0, 0, 0, 255], [0, 0, 0, 255], [255; 4]] }
+        Texture { width: 2, height: 2, texels: vec![[255; 4], [0, 0, 0, 255], [0, 0, 0, 255], [255; 4]], encoded: None }
     }
 
     #[test]
@@ -190,7 +193,7 @@ mod tests {
         let half = t.triangle_mean(&r([Wrap::Repeat; 2]), [Vec2::ZERO, Vec2::new(2.0, 0.0), Vec2::new(0.0, 2.0)]);
         assert!((half[0] - 0.5).abs() < 0.05, "{half:?}");
         // sRGB 128 is about 0.216 linear.
-        let grey = Texture { width: 1, height: 1, texels: vec![[128, 128, 128, 255]] };
+        let grey = Texture { width: 1, height: 1, texels: vec![[128, 128, 128, 255]], encoded: None };
         assert!((grey.sample(Vec2::splat(0.5), [Wrap::Clamp; 2])[0] - 0.2158).abs() < 1e-3);
     }
 

@@ -71,10 +71,15 @@ fn the_api_document_describes_the_declared_settings() {
             assert_eq!(schema[hi].as_f64(), Some(b.max), "{hi} of {}", b.name);
         }
     }
-    for name in ["tonemap", "form_factors"] {
+    for name in ["tonemap", "form_factors", "bake"] {
         let listed: Vec<String> =
             input[name]["enum"].as_array().unwrap().iter().map(|v| v.as_str().unwrap().to_owned()).collect();
         assert_eq!(listed, possible_values(name), "{name}");
-        assert_eq!(output["properties"][name]["enum"], input[name]["enum"]);
+        // A setting without a default is `null` in force until it follows from the scene.
+        let mut in_force = input[name]["enum"].as_array().unwrap().clone();
+        if declared[name].is_null() {
+            in_force.push(Value::Null);
+        }
+        assert_eq!(output["properties"][name]["enum"], Value::Array(in_force), "{name}");
     }
 }
