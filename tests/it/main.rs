@@ -1,6 +1,7 @@
 //! Integration tests: one binary, a module per subject.
 
 mod analytic;
+mod bake;
 mod bombs;
 mod cli;
 mod closed;

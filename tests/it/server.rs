@@ -816,6 +816,40 @@ fn etags_make_polling_cheap_and_views_rerender_without_solving() {
     assert_eq!(get_with(&s.url(&format!("/v1/jobs/{id}/report.json")), "If-None-Match", &rt).status, 304);
 }
 
+/// `scene.glb` is the CLI's bake of the same solve byte for byte, with the job's `bake` setting,
+/// and polls with its ETag like the images.
+#[test]
+fn the_baked_scene_is_the_clis_and_has_a_validator() {
+    let s = TestServer::start(test_config());
+    let id = submit_cornell(&s, &format!("{SMALL}&bake=irradiance"));
+    let j = wait_state(&s, &id, "converged");
+    conforms("Job", &j);
+    assert_eq!(j["settings"]["bake"], "irradiance");
+    assert_eq!(j["links"]["scene_glb"], format!("/v1/jobs/{id}/scene.glb"));
+    let url = s.url(&format!("/v1/jobs/{id}/scene.glb"));
+    let glb = get(&url);
+    assert_eq!(glb.status, 200);
+    assert_eq!(glb.header("content-type").as_deref(), Some("model/gltf-binary"));
+    let tag = glb.header("etag").unwrap();
+    let again = get_with(&url, "If-None-Match", &tag);
+    assert_eq!((again.status, again.body.is_empty()), (304, true));
+
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("c.glb");
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_hemirad"))
+        .args(["render", "-q", "--elements", "2000", "--hemicube", "32", "--width", "64", "--height", "48"])
+        .args(["--bake", "irradiance", "-o"])
+        .arg(&path)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(glb.body == std::fs::read(&path).unwrap(), "the served bake differs from the CLI's");
+    let gltf = gltf::Gltf::from_slice(&glb.body).unwrap();
+    let json = gltf.document.as_json();
+    assert!(json.materials.iter().all(|m| m.extras.as_ref().is_some_and(|e| e.get().contains("irradiance"))));
+    get(&s.url("/v1/jobs/0190a0a0-0000-7000-8000-000000000000/scene.glb")).problem(404, "no-such-job");
+}
+
 #[test]
 fn idempotency_keys_replay_and_dry_runs_do_not_queue() {
     let s = TestServer::start(test_config());
