@@ -79,13 +79,19 @@ paths:
                   contentMediaType: application/octet-stream
                 settings:
                   $ref: '#/components/schemas/SettingsInput'
+              maxProperties: 256
               propertyNames:
-                description: Part names are header parameters (RFC 7578), so no control characters or quotes.
-                pattern: '^[^\u0000-\u001f\u007f"\\]+$'
+                description: >-
+                  A part's name is a header parameter (RFC 7578): no control characters or quotes. A
+                  file part's name is the relative path the scene's URIs use: `/`-separated segments,
+                  none empty, `.` or `..`, without backslashes, `%`, `:`, `?` or `#`.
+                pattern: '^([^\u0000-\u001f\u007f"\\%:?#/]{3,}|[^\u0000-\u001f\u007f"\\%:?#/.][^\u0000-\u001f\u007f"\\%:?#/]?|\.[^\u0000-\u001f\u007f"\\%:?#/.])(/([^\u0000-\u001f\u007f"\\%:?#/]{3,}|[^\u0000-\u001f\u007f"\\%:?#/.][^\u0000-\u001f\u007f"\\%:?#/]?|\.[^\u0000-\u001f\u007f"\\%:?#/.]))*$'
               additionalProperties:
                 description: A file the scene refers to, named by its filename.
                 type: string
                 contentMediaType: application/octet-stream
+            encoding:
+              settings: {contentType: application/json}
       responses:
         '200':
           description: dry_run=true and the scene is valid; nothing was queued.
@@ -108,6 +114,31 @@ paths:
           content:
             application/json:
               schema: {$ref: '#/components/schemas/Job'}
+          links:
+            getJob:
+              operationId: getJob
+              parameters: {id: '$response.body#/id'}
+            deleteJob:
+              operationId: deleteJob
+              parameters: {id: '$response.body#/id'}
+            cancelJob:
+              operationId: cancelJob
+              parameters: {id: '$response.body#/id'}
+            getImagePng:
+              operationId: getImagePng
+              parameters: {id: '$response.body#/id'}
+            getImageExr:
+              operationId: getImageExr
+              parameters: {id: '$response.body#/id'}
+            getReport:
+              operationId: getReport
+              parameters: {id: '$response.body#/id'}
+            getSceneGlb:
+              operationId: getSceneGlb
+              parameters: {id: '$response.body#/id'}
+            followJob:
+              operationId: followJob
+              parameters: {id: '$response.body#/id'}
         '400': {$ref: '#/components/responses/Problem'}
         '413': {$ref: '#/components/responses/Problem'}
         '415': {$ref: '#/components/responses/Problem'}
@@ -358,22 +389,23 @@ components:
     width:
       name: width
       in: query
-      description: Image width, pixels (a missing side follows the aspect ratio).
-      schema: {type: integer, minimum: 1}
+      description: Image width, pixels (a missing side follows the aspect ratio); at most the server's image limit.
+      schema: {$ref: '#/components/schemas/SettingsInput/properties/width'}
     height:
       name: height
       in: query
-      description: Image height, pixels.
-      schema: {type: integer, minimum: 1}
+      description: Image height, pixels; at most the server's image limit.
+      schema: {$ref: '#/components/schemas/SettingsInput/properties/height'}
     exposure:
       name: exposure
       in: query
       description: PNG exposure, `auto` or stops (e.g. `-1.5`).
-      schema: {type: string, pattern: '^(auto|[+-]?([0-9]+\.?[0-9]*|\.[0-9]+)([eE][+-]?[0-9]+)?)$'}
+      schema: {$ref: '#/components/schemas/SettingsInput/properties/exposure'}
     tonemap:
       name: tonemap
       in: query
-      schema: {type: string, enum: [aces, reinhard, clamp]}
+      description: PNG tone curve.
+      schema: {$ref: '#/components/schemas/SettingsInput/properties/tonemap'}
     IfNoneMatch:
       name: If-None-Match
       in: header

@@ -16,7 +16,7 @@ use super::Shared;
 use crate::cancel::CancelToken;
 use crate::output::Format;
 use crate::pipeline::Prepared;
-use crate::settings::Settings;
+use crate::settings::{Caps, Settings};
 use axum::body::{Body, Bytes};
 use axum::extract::{DefaultBodyLimit, FromRequestParts, MatchedPath, Path, Query, RawQuery, Request, State};
 use axum::http::request::Parts;
@@ -60,8 +60,35 @@ pub fn routes() -> Vec<(&'static str, String)> {
     fixed.chain(Format::ALL.iter().map(|&f| ("GET", output_route(f)))).collect()
 }
 
-/// The OpenAPI document, served as it is in the repository.
+/// The OpenAPI document as it is in the repository, with the default server's limits.
 pub const OPENAPI_YAML: &str = include_str!("../../api/openapi.yaml");
+
+/// The OpenAPI document a server with `caps` serves: the repository's, with every setting's range
+/// the one [`Settings::bounds`] gives under `caps` (what [`Settings::validate`] checks; the image
+/// routes' `width` and `height` refer to the same schemas), so that a generic client generates only
+/// values this server accepts. The repository's is the default server's (a test checks it).
+pub fn openapi_document(caps: &Caps) -> Result<String, String> {
+    let mut doc: serde_json::Value = serde_norway::from_str(OPENAPI_YAML).map_err(|e| e.to_string())?;
+    for b in Settings::bounds(caps) {
+        let (lo, hi) = if b.exclusive { ("exclusiveMinimum", "exclusiveMaximum") } else { ("minimum", "maximum") };
+        for schema in ["SettingsInput", "Settings"] {
+            let at = format!("/components/schemas/{schema}/properties/{}", b.name);
+            let range = doc.pointer_mut(&at).and_then(serde_json::Value::as_object_mut).ok_or(format!("no {at}"))?;
+            range.insert(lo.into(), json_number(b.min));
+            range.insert(hi.into(), json_number(b.max));
+        }
+    }
+    serde_norway::to_string(&doc).map_err(|e| e.to_string())
+}
+
+/// A whole number as a JSON integer (`u64::MAX` exactly, not 1.8e19), anything else as a float.
+fn json_number(x: f64) -> serde_json::Value {
+    if x.fract() == 0.0 && (0.0..=u64::MAX as f64).contains(&x) {
+        serde_json::Value::from(x as u64)
+    } else {
+        serde_json::Value::from(x)
+    }
+}
 
 /// Polling hint for jobs still queued or running.
 const POLL_AFTER: Duration = Duration::from_secs(1);
@@ -77,6 +104,10 @@ static IDEMPOTENCY_KEY: HeaderName = HeaderName::from_static("idempotency-key");
 /// problem+json normaliser, panic catching, the request timeout and the body limit.
 pub fn app(state: Shared) -> Router {
     let config = state.config.clone();
+    let document = Bytes::from(openapi_document(&config.caps).unwrap_or_else(|e| {
+        tracing::error!("the OpenAPI document cannot state this server's limits ({e}); serving the default's");
+        OPENAPI_YAML.to_owned()
+    }));
     let mut router = Router::new()
         .route("/v1/jobs", post(submit).get(list_jobs))
         .route("/v1/jobs/{id}", get(get_job).delete(delete_job))
@@ -92,7 +123,7 @@ pub fn app(state: Shared) -> Router {
         .route("/healthz", get(healthz))
         .route("/readyz", get(readyz))
         .route("/metrics", get(metrics))
-        .route("/openapi.yaml", get(openapi))
+        .route("/openapi.yaml", get(move || openapi(document.clone())))
         .fallback(no_route)
         .layer(middleware::from_fn_with_state(state.clone(), count_requests))
         .layer(DefaultBodyLimit::max(config.max_body_bytes))
@@ -537,8 +568,8 @@ async fn metrics(State(st): State<Shared>) -> Result<Response, ApiError> {
     Ok(([(header::CONTENT_TYPE, super::metrics::CONTENT_TYPE)], st.metrics.render(counts)).into_response())
 }
 
-async fn openapi() -> Response {
-    ([(header::CONTENT_TYPE, "application/yaml")], OPENAPI_YAML).into_response()
+async fn openapi(document: Bytes) -> Response {
+    ([(header::CONTENT_TYPE, "application/yaml")], document).into_response()
 }
 
 async fn no_route(method: Method, uri: Uri) -> ApiError {

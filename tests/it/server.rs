@@ -982,6 +982,20 @@ async fn the_openapi_document_and_the_router_agree() {
     served.sort();
     assert_eq!(documented, served, "api/openapi.yaml and the router list different operations");
 
+    // A submission links to every operation on the job it created (so that generic clients can
+    // follow one from the other), with the id from its body.
+    let links = doc["paths"]["/v1/jobs"]["post"]["responses"]["202"]["links"].as_object().expect("links");
+    for (path, item) in doc["paths"].as_object().unwrap() {
+        if !path.contains("{id}") {
+            continue;
+        }
+        for op in item.as_object().unwrap().values().filter_map(|o| o["operationId"].as_str()) {
+            let link = links.get(op).unwrap_or_else(|| panic!("submitJob's 202 has no link to {op}"));
+            assert_eq!(link["operationId"], op);
+            assert_eq!(link["parameters"]["id"], "$response.body#/id", "{op}");
+        }
+    }
+
     // Every listed operation is routed, and every other method on those paths is 405.
     let app = hemirad::server::app(AppState::new(test_config()).unwrap());
     let id = "0190a0a0-0000-7000-8000-000000000000";
@@ -1003,12 +1017,38 @@ async fn the_openapi_document_and_the_router_agree() {
             }
         }
     }
-    // The document is served as it is.
-    let req = axum::http::Request::get("/openapi.yaml").body(axum::body::Body::empty()).unwrap();
-    let res = app.oneshot(req).await.unwrap();
-    assert_eq!(res.status(), 200);
-    let body = axum::body::to_bytes(res.into_body(), 1 << 20).await.unwrap();
-    assert_eq!(&body[..], OPENAPI_YAML.as_bytes());
+    // The document is served with the server's own limits: the repository's is the default
+    // server's, and a server with other caps states those.
+    let served = |config: Config| async {
+        let app = hemirad::server::app(AppState::new(config).unwrap());
+        let req = axum::http::Request::get("/openapi.yaml").body(axum::body::Body::empty()).unwrap();
+        let res = app.oneshot(req).await.unwrap();
+        assert_eq!(res.status(), 200);
+        assert_eq!(res.headers()["content-type"], "application/yaml");
+        let body = axum::body::to_bytes(res.into_body(), 1 << 20).await.unwrap();
+        serde_norway::from_slice::<Value>(&body).unwrap()
+    };
+    assert_eq!(served(Config { caps: Config::default().caps, ..test_config() }).await, doc);
+    let mut small = test_config();
+    small.caps.max_width = 320;
+    small.caps.max_elements = 5000;
+    let small_doc = served(small).await;
+    let input = &small_doc["components"]["schemas"]["SettingsInput"]["properties"];
+    assert_eq!((input["width"]["maximum"].as_u64(), input["elements"]["maximum"].as_u64()), (Some(320), Some(5000)));
+    assert_eq!(small_doc["components"]["schemas"]["Settings"]["properties"]["width"]["maximum"], 320);
+    assert_eq!(input["max_shots"]["maximum"].as_u64(), Some(u64::MAX));
+    assert_eq!(
+        small_doc["components"]["parameters"]["width"]["schema"]["$ref"],
+        "#/components/schemas/SettingsInput/properties/width"
+    );
+    let mut rest = small_doc.clone();
+    for (schema, name) in
+        [("SettingsInput", "width"), ("Settings", "width"), ("SettingsInput", "elements"), ("Settings", "elements")]
+    {
+        rest["components"]["schemas"][schema]["properties"][name]["maximum"] =
+            doc["components"]["schemas"][schema]["properties"][name]["maximum"].clone();
+    }
+    assert_eq!(rest, doc, "only the limits differ");
 }
 
 #[test]
