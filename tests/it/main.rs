@@ -3,6 +3,7 @@
 mod analytic;
 mod bake;
 mod bombs;
+mod cancel;
 mod cli;
 mod closed;
 mod common;
@@ -11,6 +12,7 @@ mod fuzz_regressions;
 mod hard;
 mod import;
 mod invariants;
+mod modes;
 mod props;
 mod reference;
 mod scenes;
