@@ -373,7 +373,7 @@ fn job_validators_and_event_ids_never_repeat_across_a_crash() {
 /// A value other than its default for every job setting, as `name=value` (a flag without a
 /// value for the CLI's booleans). The test below refuses a setting missing from this list, so a
 /// new one is covered as soon as it is declared.
-const EVERY_SETTING: [(&str, &str); 19] = [
+const EVERY_SETTING: [(&str, &str); 20] = [
     ("width", "40"),
     ("height", "30"),
     ("elements", "3000"),
@@ -386,6 +386,7 @@ const EVERY_SETTING: [(&str, &str); 19] = [
     ("supersample", "3"),
     ("exposure", "-0.5"),
     ("tonemap", "reinhard"),
+    ("bake", "irradiance"),
     ("seed", "7"),
     ("fixed_hemicube", "true"),
     ("overshoot", "1.3"),
@@ -422,6 +423,7 @@ fn every_setting_survives_a_kill_and_gives_the_cli_s_bytes() {
 
     let out = tempfile::tempdir().unwrap();
     let (png, exr, report) = (out.path().join("m.png"), out.path().join("m.exr"), out.path().join("m.json"));
+    let glb = out.path().join("m.glb");
     let mut cli = std::process::Command::new(env!("CARGO_BIN_EXE_hemirad"));
     cli.args(["render", "-q"]);
     for (k, v) in EVERY_SETTING {
@@ -431,12 +433,15 @@ fn every_setting_survives_a_kill_and_gives_the_cli_s_bytes() {
             _ => cli.arg(flag).arg(v),
         };
     }
-    let run = cli.arg("-o").arg(&png).arg("-o").arg(&exr).arg("--report").arg(&report).output().unwrap();
+    let run =
+        cli.arg("-o").arg(&png).arg("-o").arg(&exr).arg("-o").arg(&glb).arg("--report").arg(&report).output().unwrap();
     assert!(run.status.success(), "{}", String::from_utf8_lossy(&run.stderr));
     let served_png = get(&s.url(&format!("/v1/jobs/{id}/image.png")));
     assert!(served_png.body == std::fs::read(&png).unwrap(), "the PNG differs from the CLI's");
     let served_exr = exr_pixels(&get(&s.url(&format!("/v1/jobs/{id}/image.exr"))).body);
     assert!(served_exr.pixels == exr_pixels(&std::fs::read(&exr).unwrap()).pixels, "the EXR differs from the CLI's");
+    let served_glb = get(&s.url(&format!("/v1/jobs/{id}/scene.glb")));
+    assert!(served_glb.body == std::fs::read(&glb).unwrap(), "the baked glTF differs from the CLI's");
     let served: Value = get(&s.url(&format!("/v1/jobs/{id}/report.json"))).json();
     let cli_report: Value = serde_json::from_slice(&std::fs::read(&report).unwrap()).unwrap();
     for k in ["settings", "elements", "shots", "stop_reason", "energy", "surfaces"] {
