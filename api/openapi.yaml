@@ -45,6 +45,7 @@ paths:
         - {name: supersample, in: query, schema: {$ref: '#/components/schemas/SettingsInput/properties/supersample'}}
         - {name: exposure, in: query, schema: {$ref: '#/components/schemas/SettingsInput/properties/exposure'}}
         - {name: tonemap, in: query, schema: {$ref: '#/components/schemas/SettingsInput/properties/tonemap'}}
+        - {name: bake, in: query, schema: {$ref: '#/components/schemas/SettingsInput/properties/bake'}}
         - {name: seed, in: query, schema: {$ref: '#/components/schemas/SettingsInput/properties/seed'}}
         - {name: fixed_hemicube, in: query, schema: {$ref: '#/components/schemas/SettingsInput/properties/fixed_hemicube'}}
         - {name: overshoot, in: query, schema: {$ref: '#/components/schemas/SettingsInput/properties/overshoot'}}
@@ -78,13 +79,19 @@ paths:
                   contentMediaType: application/octet-stream
                 settings:
                   $ref: '#/components/schemas/SettingsInput'
+              maxProperties: 256
               propertyNames:
-                description: Part names are header parameters (RFC 7578), so no control characters or quotes.
-                pattern: '^[^\u0000-\u001f\u007f"\\]+$'
+                description: >-
+                  A part's name is a header parameter (RFC 7578): no control characters or quotes. A
+                  file part's name is the relative path the scene's URIs use: `/`-separated segments,
+                  none empty, `.` or `..`, without backslashes, `%`, `:`, `?` or `#`.
+                pattern: '^([^\u0000-\u001f\u007f"\\%:?#/]{3,}|[^\u0000-\u001f\u007f"\\%:?#/.][^\u0000-\u001f\u007f"\\%:?#/]?|\.[^\u0000-\u001f\u007f"\\%:?#/.])(/([^\u0000-\u001f\u007f"\\%:?#/]{3,}|[^\u0000-\u001f\u007f"\\%:?#/.][^\u0000-\u001f\u007f"\\%:?#/]?|\.[^\u0000-\u001f\u007f"\\%:?#/.]))*$'
               additionalProperties:
                 description: A file the scene refers to, named by its filename.
                 type: string
                 contentMediaType: application/octet-stream
+            encoding:
+              settings: {contentType: application/json}
       responses:
         '200':
           description: dry_run=true and the scene is valid; nothing was queued.
@@ -107,6 +114,31 @@ paths:
           content:
             application/json:
               schema: {$ref: '#/components/schemas/Job'}
+          links:
+            getJob:
+              operationId: getJob
+              parameters: {id: '$response.body#/id'}
+            deleteJob:
+              operationId: deleteJob
+              parameters: {id: '$response.body#/id'}
+            cancelJob:
+              operationId: cancelJob
+              parameters: {id: '$response.body#/id'}
+            getImagePng:
+              operationId: getImagePng
+              parameters: {id: '$response.body#/id'}
+            getImageExr:
+              operationId: getImageExr
+              parameters: {id: '$response.body#/id'}
+            getReport:
+              operationId: getReport
+              parameters: {id: '$response.body#/id'}
+            getSceneGlb:
+              operationId: getSceneGlb
+              parameters: {id: '$response.body#/id'}
+            followJob:
+              operationId: followJob
+              parameters: {id: '$response.body#/id'}
         '400': {$ref: '#/components/responses/Problem'}
         '413': {$ref: '#/components/responses/Problem'}
         '415': {$ref: '#/components/responses/Problem'}
@@ -244,6 +276,33 @@ paths:
         '304': {$ref: '#/components/responses/NotModified'}
         '404': {$ref: '#/components/responses/Problem'}
         '409': {$ref: '#/components/responses/Problem'}
+  /v1/jobs/{id}/scene.glb:
+    parameters:
+      - $ref: '#/components/parameters/id'
+    get:
+      operationId: getSceneGlb
+      summary: The latest snapshot as baked binary glTF (the solved mesh with its light in COLOR_0)
+      description: |
+        While running, the latest snapshot; once done, the final one. The solved mesh as the
+        camera render shows it: one primitive per input material with `POSITION`, `NORMAL`, the
+        input's `TEXCOORD_n` and `COLOR_0` (linear float RGB, the job's `bake` mode), the input's
+        node, mesh and material names, cameras and punctual lights. Light values are in one unit
+        per file; `asset.extras.hemirad` gives it (`radiance_scale`, W·m⁻²·sr⁻¹ per unit) with the
+        PNG's `exposure`, `tonemap` and `camera`, so radiometric values are recoverable and a viewer
+        can show the file as the PNG looks.
+      parameters:
+        - $ref: '#/components/parameters/IfNoneMatch'
+      responses:
+        '200':
+          description: The baked scene
+          headers:
+            ETag: {$ref: '#/components/headers/ETag'}
+          content:
+            model/gltf-binary:
+              schema: {type: string, contentMediaType: model/gltf-binary}
+        '304': {$ref: '#/components/responses/NotModified'}
+        '404': {$ref: '#/components/responses/Problem'}
+        '409': {$ref: '#/components/responses/Problem'}
   /v1/jobs/{id}/events:
     parameters:
       - $ref: '#/components/parameters/id'
@@ -330,22 +389,23 @@ components:
     width:
       name: width
       in: query
-      description: Image width, pixels (a missing side follows the aspect ratio).
-      schema: {type: integer, minimum: 1}
+      description: Image width, pixels (a missing side follows the aspect ratio); at most the server's image limit.
+      schema: {$ref: '#/components/schemas/SettingsInput/properties/width'}
     height:
       name: height
       in: query
-      description: Image height, pixels.
-      schema: {type: integer, minimum: 1}
+      description: Image height, pixels; at most the server's image limit.
+      schema: {$ref: '#/components/schemas/SettingsInput/properties/height'}
     exposure:
       name: exposure
       in: query
       description: PNG exposure, `auto` or stops (e.g. `-1.5`).
-      schema: {type: string, pattern: '^(auto|[+-]?([0-9]+\.?[0-9]*|\.[0-9]+)([eE][+-]?[0-9]+)?)$'}
+      schema: {$ref: '#/components/schemas/SettingsInput/properties/exposure'}
     tonemap:
       name: tonemap
       in: query
-      schema: {type: string, enum: [aces, reinhard, clamp]}
+      description: PNG tone curve.
+      schema: {$ref: '#/components/schemas/SettingsInput/properties/tonemap'}
     IfNoneMatch:
       name: If-None-Match
       in: header
@@ -471,6 +531,10 @@ components:
           enum: [aces, reinhard, clamp]
           default: aces
           description: 'PNG tone curve.'
+        bake:
+          type: string
+          enum: [radiance, irradiance]
+          description: 'Baked glTF''s vertex colours: `radiance` (unlit white materials) or `irradiance` (radiance over the reflectance; materials keep their base-colour texture); default irradiance for materials with a base-colour texture, radiance for the rest.'
         seed:
           type: integer
           minimum: 0
@@ -511,7 +575,7 @@ components:
     Settings:
       type: object
       description: The settings in force, defaults and server limits applied (`null` where a setting follows from others).
-      required: [width, height, elements, patch_elements, hemicube, threshold, max_shots, time_limit, camera, supersample, exposure, tonemap, seed, fixed_hemicube, overshoot, adaptive, form_factors, weak_shot, strong_shot]
+      required: [width, height, elements, patch_elements, hemicube, threshold, max_shots, time_limit, camera, supersample, exposure, tonemap, bake, seed, fixed_hemicube, overshoot, adaptive, form_factors, weak_shot, strong_shot]
       properties:
         width:
           type: [integer, 'null']
@@ -578,6 +642,10 @@ components:
           enum: [aces, reinhard, clamp]
           default: aces
           description: 'PNG tone curve.'
+        bake:
+          type: [string, 'null']
+          enum: [radiance, irradiance, null]
+          description: 'Baked glTF''s vertex colours: `radiance` (unlit white materials) or `irradiance` (radiance over the reflectance; materials keep their base-colour texture); default irradiance for materials with a base-colour texture, radiance for the rest.'
         seed:
           type: integer
           minimum: 0
@@ -651,12 +719,13 @@ components:
       additionalProperties: false
     Links:
       type: object
-      required: [self, image_png, image_exr, report, events, cancel]
+      required: [self, image_png, image_exr, report, scene_glb, events, cancel]
       properties:
         self: {type: string}
         image_png: {type: string}
         image_exr: {type: string}
         report: {type: string}
+        scene_glb: {type: string}
         events: {type: string}
         cancel: {type: string}
       additionalProperties: false

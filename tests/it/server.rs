@@ -816,6 +816,40 @@ fn etags_make_polling_cheap_and_views_rerender_without_solving() {
     assert_eq!(get_with(&s.url(&format!("/v1/jobs/{id}/report.json")), "If-None-Match", &rt).status, 304);
 }
 
+/// `scene.glb` is the CLI's bake of the same solve byte for byte, with the job's `bake` setting,
+/// and polls with its ETag like the images.
+#[test]
+fn the_baked_scene_is_the_clis_and_has_a_validator() {
+    let s = TestServer::start(test_config());
+    let id = submit_cornell(&s, &format!("{SMALL}&bake=irradiance"));
+    let j = wait_state(&s, &id, "converged");
+    conforms("Job", &j);
+    assert_eq!(j["settings"]["bake"], "irradiance");
+    assert_eq!(j["links"]["scene_glb"], format!("/v1/jobs/{id}/scene.glb"));
+    let url = s.url(&format!("/v1/jobs/{id}/scene.glb"));
+    let glb = get(&url);
+    assert_eq!(glb.status, 200);
+    assert_eq!(glb.header("content-type").as_deref(), Some("model/gltf-binary"));
+    let tag = glb.header("etag").unwrap();
+    let again = get_with(&url, "If-None-Match", &tag);
+    assert_eq!((again.status, again.body.is_empty()), (304, true));
+
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("c.glb");
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_hemirad"))
+        .args(["render", "-q", "--elements", "2000", "--hemicube", "32", "--width", "64", "--height", "48"])
+        .args(["--bake", "irradiance", "-o"])
+        .arg(&path)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(glb.body == std::fs::read(&path).unwrap(), "the served bake differs from the CLI's");
+    let gltf = gltf::Gltf::from_slice(&glb.body).unwrap();
+    let json = gltf.document.as_json();
+    assert!(json.materials.iter().all(|m| m.extras.as_ref().is_some_and(|e| e.get().contains("irradiance"))));
+    get(&s.url("/v1/jobs/0190a0a0-0000-7000-8000-000000000000/scene.glb")).problem(404, "no-such-job");
+}
+
 #[test]
 fn idempotency_keys_replay_and_dry_runs_do_not_queue() {
     let s = TestServer::start(test_config());
@@ -948,6 +982,20 @@ async fn the_openapi_document_and_the_router_agree() {
     served.sort();
     assert_eq!(documented, served, "api/openapi.yaml and the router list different operations");
 
+    // A submission links to every operation on the job it created (so that generic clients can
+    // follow one from the other), with the id from its body.
+    let links = doc["paths"]["/v1/jobs"]["post"]["responses"]["202"]["links"].as_object().expect("links");
+    for (path, item) in doc["paths"].as_object().unwrap() {
+        if !path.contains("{id}") {
+            continue;
+        }
+        for op in item.as_object().unwrap().values().filter_map(|o| o["operationId"].as_str()) {
+            let link = links.get(op).unwrap_or_else(|| panic!("submitJob's 202 has no link to {op}"));
+            assert_eq!(link["operationId"], op);
+            assert_eq!(link["parameters"]["id"], "$response.body#/id", "{op}");
+        }
+    }
+
     // Every listed operation is routed, and every other method on those paths is 405.
     let app = hemirad::server::app(AppState::new(test_config()).unwrap());
     let id = "0190a0a0-0000-7000-8000-000000000000";
@@ -969,12 +1017,38 @@ async fn the_openapi_document_and_the_router_agree() {
             }
         }
     }
-    // The document is served as it is.
-    let req = axum::http::Request::get("/openapi.yaml").body(axum::body::Body::empty()).unwrap();
-    let res = app.oneshot(req).await.unwrap();
-    assert_eq!(res.status(), 200);
-    let body = axum::body::to_bytes(res.into_body(), 1 << 20).await.unwrap();
-    assert_eq!(&body[..], OPENAPI_YAML.as_bytes());
+    // The document is served with the server's own limits: the repository's is the default
+    // server's, and a server with other caps states those.
+    let served = |config: Config| async {
+        let app = hemirad::server::app(AppState::new(config).unwrap());
+        let req = axum::http::Request::get("/openapi.yaml").body(axum::body::Body::empty()).unwrap();
+        let res = app.oneshot(req).await.unwrap();
+        assert_eq!(res.status(), 200);
+        assert_eq!(res.headers()["content-type"], "application/yaml");
+        let body = axum::body::to_bytes(res.into_body(), 1 << 20).await.unwrap();
+        serde_norway::from_slice::<Value>(&body).unwrap()
+    };
+    assert_eq!(served(Config { caps: Config::default().caps, ..test_config() }).await, doc);
+    let mut small = test_config();
+    small.caps.max_width = 320;
+    small.caps.max_elements = 5000;
+    let small_doc = served(small).await;
+    let input = &small_doc["components"]["schemas"]["SettingsInput"]["properties"];
+    assert_eq!((input["width"]["maximum"].as_u64(), input["elements"]["maximum"].as_u64()), (Some(320), Some(5000)));
+    assert_eq!(small_doc["components"]["schemas"]["Settings"]["properties"]["width"]["maximum"], 320);
+    assert_eq!(input["max_shots"]["maximum"].as_u64(), Some(u64::MAX));
+    assert_eq!(
+        small_doc["components"]["parameters"]["width"]["schema"]["$ref"],
+        "#/components/schemas/SettingsInput/properties/width"
+    );
+    let mut rest = small_doc.clone();
+    for (schema, name) in
+        [("SettingsInput", "width"), ("Settings", "width"), ("SettingsInput", "elements"), ("Settings", "elements")]
+    {
+        rest["components"]["schemas"][schema]["properties"][name]["maximum"] =
+            doc["components"]["schemas"][schema]["properties"][name]["maximum"].clone();
+    }
+    assert_eq!(rest, doc, "only the limits differ");
 }
 
 #[test]
