@@ -288,6 +288,72 @@ impl Settings {
     }
 }
 
+/// What kind of value a setting takes, as its flag's parser reads it.
+#[derive(Clone, Debug, PartialEq)]
+pub enum Kind {
+    /// Given or not (`--adaptive`; `adaptive=true` in the API).
+    Flag,
+    Integer,
+    Number,
+    /// One of these names.
+    Choice(Vec<String>),
+    /// Text the setting's own parser reads (`exposure`: `auto` or stops).
+    Text,
+}
+
+/// One setting as a front end presents it. Everything here is read off the declaration — the
+/// flag's help and parser, the default, [`Settings::bounds`] — so a form or schema built from it
+/// never repeats a name, a default or a limit.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Described {
+    pub name: String,
+    /// The flag's help, which is the field's doc comment.
+    pub help: String,
+    pub kind: Kind,
+    /// The default as the API writes it; `null` where it follows from other settings or the scene.
+    pub default: serde_json::Value,
+    /// The range under the caps in force, for numeric settings.
+    pub bounds: Option<Bounds>,
+}
+
+impl Settings {
+    /// Every setting in declaration order, described under `caps`.
+    pub fn describe(caps: &Caps) -> Vec<Described> {
+        use clap::Args;
+        use std::any::TypeId;
+        let defaults = match serde_json::to_value(Settings::default()) {
+            Ok(serde_json::Value::Object(m)) => m,
+            _ => serde_json::Map::new(),
+        };
+        let bounds = Settings::bounds(caps);
+        let integers = [TypeId::of::<usize>(), TypeId::of::<u64>(), TypeId::of::<u32>()];
+        let cmd = Settings::augment_args(clap::Command::new("settings"));
+        cmd.get_arguments()
+            .filter_map(|arg| {
+                let name = arg.get_id().as_str();
+                let default = defaults.get(name)?.clone();
+                let parser = arg.get_value_parser().type_id();
+                let choices: Vec<String> = arg.get_possible_values().iter().map(|p| p.get_name().to_owned()).collect();
+                // A flag's parser is a bool's, which has the possible values true and false.
+                let kind = if matches!(arg.get_action(), clap::ArgAction::SetTrue) {
+                    Kind::Flag
+                } else if !choices.is_empty() {
+                    Kind::Choice(choices)
+                } else if integers.iter().any(|t| parser == *t) {
+                    Kind::Integer
+                } else if parser == TypeId::of::<f64>() {
+                    Kind::Number
+                } else {
+                    Kind::Text
+                };
+                let help = arg.get_long_help().or(arg.get_help()).map(|h| h.to_string()).unwrap_or_default();
+                let bounds = bounds.iter().find(|b| b.name == name).copied();
+                Some(Described { name: name.to_owned(), help, kind, default, bounds })
+            })
+            .collect()
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -364,6 +430,37 @@ mod tests {
         assert_eq!(e.name, "weak_shot");
         let e = Settings { threshold: 1.0, ..Settings::default() }.validate(&Caps::default()).unwrap_err();
         assert_eq!(e.name, "threshold");
+    }
+
+    #[test]
+    fn the_description_covers_every_setting_with_its_kind_default_and_bounds() {
+        let caps = Caps { max_elements: 777, ..Caps::default() };
+        let described = Settings::describe(&caps);
+        let names: Vec<&str> = described.iter().map(|d| d.name.as_str()).collect();
+        let json = serde_json::to_value(Settings::default()).unwrap();
+        let mut declared: Vec<&str> = json.as_object().unwrap().keys().map(String::as_str).collect();
+        let mut sorted = names.clone();
+        sorted.sort();
+        declared.sort();
+        assert_eq!(sorted, declared);
+        assert_eq!(names[..2], ["width", "height"], "declaration order");
+        let get = |n: &str| described.iter().find(|d| d.name == n).unwrap();
+        assert_eq!(get("elements").kind, Kind::Integer);
+        assert_eq!(get("elements").default, DEFAULT_ELEMENTS);
+        assert_eq!(get("elements").bounds.map(|b| b.max), Some(777.0));
+        assert_eq!(get("width").kind, Kind::Integer);
+        assert_eq!(get("width").default, serde_json::Value::Null);
+        assert_eq!(get("threshold").kind, Kind::Number);
+        assert!(get("threshold").bounds.is_some_and(|b| b.exclusive));
+        assert_eq!(get("max_shots").kind, Kind::Integer);
+        assert_eq!(get("overshoot").kind, Kind::Number);
+        assert_eq!(get("adaptive").kind, Kind::Flag);
+        assert_eq!(get("adaptive").default, false);
+        assert_eq!(get("tonemap").kind, Kind::Choice(vec!["aces".into(), "reinhard".into(), "clamp".into()]));
+        assert_eq!(get("exposure").kind, Kind::Text);
+        assert_eq!(get("exposure").default, "auto");
+        assert!(get("supersample").help.starts_with("Samples per pixel"));
+        assert!(described.iter().all(|d| !d.help.is_empty()), "every setting has help");
     }
 
     #[test]
