@@ -319,6 +319,129 @@ paths:
               schema:
                 type: object
                 description: The OpenAPI 3.1 document, as YAML.
+  /v1/settings:
+    get:
+      operationId: settingsSchema
+      summary: The settings a job may give on this server, with their defaults and this server's limits
+      description: |
+        A JSON Schema of `SettingsInput` read off the settings' declaration: each setting's type,
+        default, description, enum values and bounds under this server's configured caps (where
+        `SettingsInput` states the default caps), with the server's solve limit as `time_limit`'s
+        maximum and default. Properties come in declaration order. The web page builds its form from it.
+      responses:
+        '200':
+          description: The schema
+          content:
+            application/json:
+              schema: {$ref: '#/components/schemas/SettingsSchema'}
+  /:
+    get:
+      operationId: page
+      summary: The web page (submit scenes, watch jobs converge, view and download their outputs)
+      parameters:
+        - $ref: '#/components/parameters/IfNoneMatch'
+      responses:
+        '200': {$ref: '#/components/responses/Page'}
+        '304': {$ref: '#/components/responses/NotModified'}
+  /ui/app.css:
+    get:
+      operationId: pageStyle
+      summary: The page's stylesheet
+      parameters:
+        - $ref: '#/components/parameters/IfNoneMatch'
+      responses:
+        '200': {$ref: '#/components/responses/Stylesheet'}
+        '304': {$ref: '#/components/responses/NotModified'}
+  /ui/app.js:
+    get:
+      operationId: pageScript
+      summary: The page's script (an ES module)
+      parameters:
+        - $ref: '#/components/parameters/IfNoneMatch'
+      responses:
+        '200': {$ref: '#/components/responses/Script'}
+        '304': {$ref: '#/components/responses/NotModified'}
+  /ui/view3d.js:
+    get:
+      operationId: pageViewScript
+      summary: The page's 3D view (an ES module)
+      parameters:
+        - $ref: '#/components/parameters/IfNoneMatch'
+      responses:
+        '200': {$ref: '#/components/responses/Script'}
+        '304': {$ref: '#/components/responses/NotModified'}
+  /ui/cornell.gltf:
+    get:
+      operationId: pageCornell
+      summary: The built-in Cornell box, which the page offers as a scene
+      parameters:
+        - $ref: '#/components/parameters/IfNoneMatch'
+      responses:
+        '200': {$ref: '#/components/responses/Gltf'}
+        '304': {$ref: '#/components/responses/NotModified'}
+  /ui/vendor/three/LICENSE:
+    get:
+      operationId: threeLicense
+      summary: three.js's licence (MIT)
+      parameters:
+        - $ref: '#/components/parameters/IfNoneMatch'
+      responses:
+        '200': {$ref: '#/components/responses/Text'}
+        '304': {$ref: '#/components/responses/NotModified'}
+  /ui/vendor/three/build/three.core.js:
+    get:
+      operationId: threeCore
+      summary: three.js 0.187.0 as npm ships it, the core
+      parameters:
+        - $ref: '#/components/parameters/IfNoneMatch'
+      responses:
+        '200': {$ref: '#/components/responses/Script'}
+        '304': {$ref: '#/components/responses/NotModified'}
+  /ui/vendor/three/build/three.module.js:
+    get:
+      operationId: threeModule
+      summary: three.js 0.187.0, the WebGL renderer and the module the page imports
+      parameters:
+        - $ref: '#/components/parameters/IfNoneMatch'
+      responses:
+        '200': {$ref: '#/components/responses/Script'}
+        '304': {$ref: '#/components/responses/NotModified'}
+  /ui/vendor/three/examples/jsm/controls/OrbitControls.js:
+    get:
+      operationId: threeOrbitControls
+      summary: three.js 0.187.0, OrbitControls
+      parameters:
+        - $ref: '#/components/parameters/IfNoneMatch'
+      responses:
+        '200': {$ref: '#/components/responses/Script'}
+        '304': {$ref: '#/components/responses/NotModified'}
+  /ui/vendor/three/examples/jsm/loaders/GLTFLoader.js:
+    get:
+      operationId: threeGltfLoader
+      summary: three.js 0.187.0, GLTFLoader
+      parameters:
+        - $ref: '#/components/parameters/IfNoneMatch'
+      responses:
+        '200': {$ref: '#/components/responses/Script'}
+        '304': {$ref: '#/components/responses/NotModified'}
+  /ui/vendor/three/examples/jsm/utils/BufferGeometryUtils.js:
+    get:
+      operationId: threeBufferGeometryUtils
+      summary: three.js 0.187.0, BufferGeometryUtils (GLTFLoader imports it)
+      parameters:
+        - $ref: '#/components/parameters/IfNoneMatch'
+      responses:
+        '200': {$ref: '#/components/responses/Script'}
+        '304': {$ref: '#/components/responses/NotModified'}
+  /ui/vendor/three/examples/jsm/utils/SkeletonUtils.js:
+    get:
+      operationId: threeSkeletonUtils
+      summary: three.js 0.187.0, SkeletonUtils (GLTFLoader imports it)
+      parameters:
+        - $ref: '#/components/parameters/IfNoneMatch'
+      responses:
+        '200': {$ref: '#/components/responses/Script'}
+        '304': {$ref: '#/components/responses/NotModified'}
 components:
   parameters:
     id:
@@ -381,6 +504,41 @@ components:
       description: The representation named by If-None-Match is current.
       headers:
         ETag: {$ref: '#/components/headers/ETag'}
+    Page:
+      description: The page (with a Content-Security-Policy that keeps it to this origin), compiled into the server and revalidated on each use (`Cache-Control` is `no-cache`).
+      headers:
+        ETag: {$ref: '#/components/headers/ETag'}
+      content:
+        text/html:
+          schema: {type: string}
+    Stylesheet:
+      description: A stylesheet of the page, compiled into the server and revalidated on each use (`Cache-Control` is `no-cache`).
+      headers:
+        ETag: {$ref: '#/components/headers/ETag'}
+      content:
+        text/css:
+          schema: {type: string}
+    Script:
+      description: A script of the page (an ES module), compiled into the server and revalidated on each use (`Cache-Control` is `no-cache`).
+      headers:
+        ETag: {$ref: '#/components/headers/ETag'}
+      content:
+        text/javascript:
+          schema: {type: string}
+    Gltf:
+      description: A glTF scene, compiled into the server and revalidated on each use (`Cache-Control` is `no-cache`).
+      headers:
+        ETag: {$ref: '#/components/headers/ETag'}
+      content:
+        model/gltf+json:
+          schema: {type: string}
+    Text:
+      description: Plain text, compiled into the server and revalidated on each use (`Cache-Control` is `no-cache`).
+      headers:
+        ETag: {$ref: '#/components/headers/ETag'}
+      content:
+        text/plain:
+          schema: {type: string}
   schemas:
     State:
       type: string
@@ -614,6 +772,33 @@ components:
           maximum: 1
           default: 0.005
           description: 'Shots carrying more than this fraction of the emitted power render the hemicube at twice the resolution (0: never).'
+      additionalProperties: false
+    SettingsSchema:
+      type: object
+      description: A JSON Schema (2020-12 vocabulary) of the settings object; see `GET /v1/settings`.
+      required: [type, description, properties, additionalProperties]
+      properties:
+        type: {type: string, const: object}
+        description: {type: string}
+        properties:
+          type: object
+          description: One JSON Schema per setting, by name, in declaration order.
+          additionalProperties:
+            type: object
+            required: [type, description]
+            properties:
+              type: {type: string, enum: [boolean, integer, number, string]}
+              description: {type: string}
+              default: {}
+              enum:
+                type: array
+                items: {type: string}
+              minimum: {type: number}
+              maximum: {type: number}
+              exclusiveMinimum: {type: number}
+              exclusiveMaximum: {type: number}
+            additionalProperties: false
+        additionalProperties: {type: boolean, const: false}
       additionalProperties: false
     Scene:
       type: object

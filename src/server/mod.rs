@@ -17,6 +17,7 @@
 //!   records, snapshots, submissions and results.
 //! * [`images`] — every output format of a snapshot, made on request and cached; [`events`] — SSE.
 //! * [`metrics`] — Prometheus counters; [`config`] — every limit, with its default.
+//! * [`web`] — the web page at `/` and the files it loads, compiled in.
 //!
 //! Threads: the async runtime only parses, routes and streams. Solves run on a rayon pool of
 //! `workers` threads, renders on a separate rayon pool entered from `spawn_blocking`, imports on
@@ -35,6 +36,7 @@ pub mod routes;
 pub mod solve;
 pub mod store;
 pub mod upload;
+pub mod web;
 pub mod wire;
 
 pub use config::Config;

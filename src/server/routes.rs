@@ -11,7 +11,10 @@ use super::job::{Fingerprint, JobId, JobRecord, JobState, SceneSummary, Snapshot
 use super::live::LiveJob;
 use super::manager::Submitted;
 use super::upload;
-use super::wire::{self, DryRunView, GivenSettings, Health, ImageQuery, JobList, JobView, ListQuery, Readiness};
+use super::web::{self, Asset};
+use super::wire::{
+    self, DryRunView, GivenSettings, Health, ImageQuery, JobList, JobView, ListQuery, Readiness, SettingsSchema,
+};
 use super::Shared;
 use crate::cancel::CancelToken;
 use crate::output::Format;
@@ -46,6 +49,7 @@ const FIXED_ROUTES: &[(&str, &str)] = &[
     ("GET", "/readyz"),
     ("GET", "/metrics"),
     ("GET", "/openapi.yaml"),
+    ("GET", "/v1/settings"),
 ];
 
 /// Where a job's output in `format` is served.
@@ -53,11 +57,12 @@ fn output_route(format: Format) -> String {
     format!("/v1/jobs/{{id}}/{}", format.file_name())
 }
 
-/// Every route the service answers, as (method, path template): the fixed ones and a `GET` per
-/// output format.
+/// Every route the service answers, as (method, path template): the fixed ones, a `GET` per
+/// output format and one per file of the web page.
 pub fn routes() -> Vec<(&'static str, String)> {
     let fixed = FIXED_ROUTES.iter().map(|&(m, p)| (m, p.to_owned()));
-    fixed.chain(Format::ALL.iter().map(|&f| ("GET", output_route(f)))).collect()
+    let outputs = Format::ALL.iter().map(|&f| ("GET", output_route(f)));
+    fixed.chain(outputs).chain(web::ASSETS.iter().map(|a| ("GET", a.route.to_owned()))).collect()
 }
 
 /// The OpenAPI document, served as it is in the repository.
@@ -88,7 +93,11 @@ pub fn app(state: Shared) -> Router {
         };
         router = router.route(&output_route(format), get(handler));
     }
+    for asset in web::ASSETS {
+        router = router.route(asset.route, get(move |headers: HeaderMap| page_file(asset, headers)));
+    }
     router
+        .route("/v1/settings", get(settings_schema))
         .route("/healthz", get(healthz))
         .route("/readyz", get(readyz))
         .route("/metrics", get(metrics))
@@ -539,6 +548,29 @@ async fn metrics(State(st): State<Shared>) -> Result<Response, ApiError> {
 
 async fn openapi() -> Response {
     ([(header::CONTENT_TYPE, "application/yaml")], OPENAPI_YAML).into_response()
+}
+
+/// `GET /v1/settings`: the settings form's source (see [`SettingsSchema`]).
+async fn settings_schema(State(st): State<Shared>) -> Json<SettingsSchema> {
+    Json(SettingsSchema::of(&st.config.caps, st.config.max_solve_time))
+}
+
+/// A file of the web page, revalidated on every use (`no-cache`: a new binary may bring new bytes
+/// under the same name) and `304` while the browser's copy is current.
+async fn page_file(asset: &'static Asset, headers: HeaderMap) -> Response {
+    let tag = asset.etag();
+    if not_modified(&headers, tag) {
+        return not_modified_response(tag);
+    }
+    let mut res = ([(header::CONTENT_TYPE, asset.media_type())], asset.bytes).into_response();
+    set(&mut res, header::ETAG, tag);
+    set(&mut res, header::CACHE_CONTROL, "no-cache");
+    set(&mut res, header::X_CONTENT_TYPE_OPTIONS, "nosniff");
+    if asset.media_type().starts_with("text/html") {
+        set(&mut res, header::CONTENT_SECURITY_POLICY, &web::CONTENT_SECURITY_POLICY);
+        set(&mut res, header::REFERRER_POLICY, "no-referrer");
+    }
+    res
 }
 
 async fn no_route(method: Method, uri: Uri) -> ApiError {

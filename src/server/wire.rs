@@ -3,7 +3,7 @@
 
 use super::job::{JobRecord, SceneSummary};
 use crate::output::{Exposure, Format, ToneMap};
-use crate::settings::{Caps, Settings, SettingsError};
+use crate::settings::{Caps, Kind, Settings, SettingsError};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::time::{Duration, SystemTime};
@@ -58,6 +58,83 @@ pub fn within_limits(mut s: Settings, caps: &Caps, max_solve: Duration) -> Resul
     }
     s.validate(caps)?;
     Ok(s)
+}
+
+/// `GET /v1/settings`: what a job may set on this server, as a JSON Schema object in the vocabulary
+/// of `api/openapi.yaml`'s `SettingsInput`, read off [`Settings::describe`] under this server's caps,
+/// with its solve limit as `time_limit`'s maximum and default (what [`within_limits`] applies).
+/// Properties are in declaration order, which is the order a form shows them in.
+#[derive(Debug, Serialize)]
+pub struct SettingsSchema {
+    #[serde(rename = "type")]
+    pub kind: &'static str,
+    pub description: &'static str,
+    #[serde(serialize_with = "in_order")]
+    pub properties: Vec<(String, serde_json::Value)>,
+    #[serde(rename = "additionalProperties")]
+    pub additional_properties: bool,
+}
+
+fn in_order<S: serde::Serializer>(props: &[(String, serde_json::Value)], s: S) -> Result<S::Ok, S::Error> {
+    s.collect_map(props.iter().map(|(k, v)| (k, v)))
+}
+
+/// A bound as JSON: an integer setting's as an integer (`u64::MAX` exactly, not as a float).
+fn bound_value(v: f64, integer: bool) -> serde_json::Value {
+    if integer && v >= 0.0 && v.fract() == 0.0 {
+        serde_json::Value::from(v as u64)
+    } else {
+        serde_json::Value::from(v)
+    }
+}
+
+impl SettingsSchema {
+    pub fn of(caps: &Caps, max_solve: Duration) -> SettingsSchema {
+        use serde_json::Value;
+        let max_secs = max_solve.as_secs_f64();
+        let properties = Settings::describe(caps)
+            .into_iter()
+            .map(|d| {
+                let mut p = serde_json::Map::new();
+                let ty = match &d.kind {
+                    Kind::Flag => "boolean",
+                    Kind::Integer => "integer",
+                    Kind::Number => "number",
+                    Kind::Choice(_) | Kind::Text => "string",
+                };
+                p.insert("type".into(), ty.into());
+                if let Kind::Choice(names) = &d.kind {
+                    p.insert("enum".into(), names.clone().into());
+                }
+                if let Some(b) = d.bounds {
+                    let integer = d.kind == Kind::Integer;
+                    let (lo, hi) =
+                        if b.exclusive { ("exclusiveMinimum", "exclusiveMaximum") } else { ("minimum", "maximum") };
+                    p.insert(lo.into(), bound_value(b.min, integer));
+                    p.insert(hi.into(), bound_value(b.max, integer));
+                }
+                let mut default = d.default;
+                if d.name == "time_limit" {
+                    p.remove("exclusiveMaximum");
+                    p.insert("maximum".into(), max_secs.into());
+                    default = max_secs.into();
+                }
+                if !default.is_null() {
+                    p.insert("default".into(), default);
+                }
+                p.insert("description".into(), d.help.into());
+                (d.name, Value::Object(p))
+            })
+            .collect();
+        SettingsSchema {
+            kind: "object",
+            description:
+                "The settings a job may give (query parameters of POST /v1/jobs, or its multipart settings part), \
+                          with this server's limits; a setting left out takes its default.",
+            properties,
+            additional_properties: false,
+        }
+    }
 }
 
 /// Query parameters of an image download: a new view of the job's latest state.

@@ -21,3 +21,4 @@ mod server_faults;
 mod server_load;
 mod server_process;
 mod settings;
+mod web;

@@ -958,7 +958,8 @@ async fn the_openapi_document_and_the_router_agree() {
                 axum::http::Request::builder().method(method).uri(&concrete).body(axum::body::Body::empty()).unwrap();
             let res = app.clone().oneshot(req).await.unwrap();
             let status = res.status().as_u16();
-            let body = axum::body::to_bytes(res.into_body(), 1 << 20).await.unwrap();
+            // Large enough for the biggest file the page loads (three.js's core).
+            let body = axum::body::to_bytes(res.into_body(), 1 << 24).await.unwrap();
             let listed = item.get(method.to_lowercase()).is_some();
             if listed {
                 assert_ne!(status, 405, "{method} {path}");
