@@ -78,13 +78,34 @@ function clearProblem() {
 
 let schema = null;
 
+/**
+ * A setting's bounds as the form uses them. A bound past what a JavaScript number holds exactly
+ * (a 64-bit integer's whole range) is no bound a person meets, so it is left out.
+ */
+function boundsOf(p) {
+  const exact = (v) => (v !== undefined && Math.abs(v) <= Number.MAX_SAFE_INTEGER ? v : undefined);
+  return {
+    lo: exact(p.minimum ?? p.exclusiveMinimum),
+    hi: exact(p.maximum ?? p.exclusiveMaximum),
+    openLo: p.exclusiveMinimum !== undefined,
+    openHi: p.exclusiveMaximum !== undefined,
+  };
+}
+
 function limitsText(p) {
-  const lo = p.minimum ?? p.exclusiveMinimum;
-  const hi = p.maximum ?? p.exclusiveMaximum;
+  const { lo, hi, openLo, openHi } = boundsOf(p);
   if (lo === undefined && hi === undefined) return '';
-  const open = p.exclusiveMinimum !== undefined ? '(' : '[';
-  const close = p.exclusiveMaximum !== undefined ? ')' : ']';
-  return ` Range ${open}${lo ?? '−∞'}, ${hi ?? '∞'}${close}.`;
+  const open = openLo || lo === undefined ? '(' : '[';
+  const close = openHi || hi === undefined ? ')' : ']';
+  return `Range ${open}${lo ?? '−∞'}, ${hi ?? '∞'}${close}.`;
+}
+
+/** The help under a field: the setting's description, then its range. */
+function helpText(p) {
+  const description = (p.description || '').trim();
+  const range = limitsText(p);
+  if (!range) return description;
+  return description ? `${description}${/[.!?]$/.test(description) ? '' : '.'} ${range}` : range;
 }
 
 function fieldFor(name, p) {
@@ -96,7 +117,7 @@ function fieldFor(name, p) {
   const help = document.createElement('span');
   help.className = 'help';
   help.id = `${id}-help`;
-  help.textContent = (p.description || '') + limitsText(p);
+  help.textContent = helpText(p);
   let input;
   if (p.type === 'boolean') {
     wrap.classList.add('flag');
@@ -119,8 +140,7 @@ function fieldFor(name, p) {
       input.type = 'number';
       input.inputMode = p.type === 'integer' ? 'numeric' : 'decimal';
       input.step = p.type === 'integer' ? '1' : 'any';
-      const lo = p.minimum ?? p.exclusiveMinimum;
-      const hi = p.maximum ?? p.exclusiveMaximum;
+      const { lo, hi } = boundsOf(p);
       if (lo !== undefined) input.min = String(lo);
       if (hi !== undefined) input.max = String(hi);
     } else {
@@ -609,8 +629,14 @@ async function remove() {
 
 function start() {
   $('job-form').addEventListener('submit', submit);
-  $('file-input').addEventListener('change', (e) => choose(Array.from(e.target.files).map((file) => ({ file, path: file.name }))));
-  $('folder-input').addEventListener('change', (e) => choose(Array.from(e.target.files).map((file) => ({ file, path: belowTop(file.webkitRelativePath || file.name) }))));
+  // Each pick is a new choice: the input is emptied once read, so picking the same file again is
+  // a change too and a later pick does not add to an earlier one.
+  const picked = (pathOf) => (e) => {
+    choose(Array.from(e.target.files).map((file) => ({ file, path: pathOf(file) })));
+    e.target.value = '';
+  };
+  $('file-input').addEventListener('change', picked((file) => file.name));
+  $('folder-input').addEventListener('change', picked((file) => belowTop(file.webkitRelativePath || file.name)));
   $('cornell').addEventListener('click', () => {
     clearProblem();
     setChosen({ cornell: true }, 'The built-in Cornell box.');

@@ -1,6 +1,7 @@
 // The 3D view: a job's baked scene (scene.glb: the solved mesh with its light in COLOR_0 and unlit
 // materials), drawn by three.js and orbited with the mouse, touch or the keyboard. It opens from
-// the scene's first camera, the one the image view renders from, so the two start alike.
+// the camera the image view renders from, with the same exposure and tone curve, so the two start
+// alike.
 
 import * as THREE from 'three';
 import { GLTFLoader } from 'three/addons/loaders/GLTFLoader.js';
@@ -21,16 +22,39 @@ function disposeTree(root) {
   });
 }
 
+// The PNG's `aces` curve is Narkowicz's fit (2015), per channel after exposure, which three.js
+// does not have (its ACESFilmic is Hill's fit): it goes in as three.js's custom tone mapping.
+THREE.ShaderChunk.tonemapping_pars_fragment = THREE.ShaderChunk.tonemapping_pars_fragment.replace(
+  'vec3 CustomToneMapping( vec3 color ) { return color; }',
+  `vec3 CustomToneMapping( vec3 color ) {
+    vec3 x = max( color * toneMappingExposure, vec3( 0.0 ) );
+    return saturate( x * ( 2.51 * x + 0.03 ) / ( x * ( 2.43 * x + 0.59 ) + 0.14 ) );
+  }`,
+);
+
 /**
- * How the file asks to be shown. The bake keeps its light in 0..1 (glTF's range for COLOR_0) and
- * records in the asset's extras how the PNG displayed it; where it says so, the view applies the
- * same exposure and ACES tone curve, else it shows COLOR_0 as it is.
+ * The PNG's tone curves (the `tonemap` setting) in three.js, each the same function of the
+ * exposed linear value: `reinhard` is x / (1 + x) in both, `clamp` is three.js's Linear (min(x, 1)).
+ */
+const TONE_MAPPINGS = {
+  aces: THREE.CustomToneMapping,
+  reinhard: THREE.ReinhardToneMapping,
+  clamp: THREE.LinearToneMapping,
+};
+
+/**
+ * How the file asks to be shown. The bake keeps its light in 0..1 (glTF's range for COLOR_0) in a
+ * unit per file, and `asset.extras.hemirad` records that unit (`radiance_scale`, W·m⁻²·sr⁻¹ per
+ * unit) with the PNG's display transform (`exposure`, `tonemap`) and the camera it is rendered
+ * from: the view exposes by radiance_scale × exposure and applies the same tone curve, so it looks
+ * as the PNG does. A file without them is shown as it is, from its first camera.
  */
 function displayOf(asset) {
-  const x = (asset && asset.extras && (asset.extras.hemirad || asset.extras)) || {};
-  const scale = Number(x.display_scale);
-  if (Number.isFinite(scale) && scale > 0) return { exposure: scale, toneMapping: THREE.ACESFilmicToneMapping };
-  return { exposure: 1, toneMapping: THREE.NoToneMapping };
+  const x = (asset && asset.extras && asset.extras.hemirad) || {};
+  const scale = Number(x.radiance_scale) * Number(x.exposure);
+  const camera = Number.isInteger(x.camera) ? x.camera : 0;
+  if (!(Number.isFinite(scale) && scale > 0)) return { exposure: 1, toneMapping: THREE.NoToneMapping, camera };
+  return { exposure: scale, toneMapping: TONE_MAPPINGS[x.tonemap] ?? THREE.LinearToneMapping, camera };
 }
 
 export class SceneView {
@@ -109,26 +133,31 @@ export class SceneView {
       disposeTree(this.root);
     }
     this.root = gltf.scene;
+    // The file's punctual lights are there for engines that relight it; their light is already in
+    // the bake, so the view leaves them off.
+    this.root.traverse((o) => {
+      if (o.isLight) o.visible = false;
+    });
     this.scene.add(this.root);
     const display = displayOf(gltf.asset);
     this.renderer.toneMapping = display.toneMapping;
     this.renderer.toneMappingExposure = display.exposure;
     if (this.job !== job) {
       this.job = job;
-      this.frame(gltf);
+      this.frame(gltf, display.camera);
     }
     this.note.hidden = true;
     this.draw();
     this.canvas.dataset.snapshot = String(version);
   }
 
-  /** The view from the scene's first camera, else one that frames the whole scene. */
-  frame(gltf) {
+  /** The view from the file's camera `index`, else one that frames the whole scene. */
+  frame(gltf, index) {
     this.root.updateMatrixWorld(true);
     const box = new THREE.Box3().setFromObject(this.root);
     const centre = box.getCenter(new THREE.Vector3());
     const size = box.getSize(new THREE.Vector3()).length() || 1;
-    const cam = gltf.cameras.find((c) => c.isPerspectiveCamera);
+    const cam = [gltf.cameras[index], ...gltf.cameras].find((c) => c && c.isPerspectiveCamera);
     if (cam) {
       const position = cam.getWorldPosition(new THREE.Vector3());
       const forward = cam.getWorldDirection(new THREE.Vector3());
