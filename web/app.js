@@ -127,12 +127,16 @@ function fieldFor(name, p) {
     label.append(input, document.createTextNode(name));
   } else if (Array.isArray(p.enum)) {
     input = document.createElement('select');
-    for (const v of p.enum) {
+    // A choice without a default follows from other settings or the scene: its first option is
+    // to leave it so, sent as nothing.
+    const options = p.default === undefined ? ['', ...p.enum] : p.enum;
+    for (const v of options) {
       const o = document.createElement('option');
-      o.value = o.textContent = v;
+      o.value = v;
+      o.textContent = v || 'automatic';
       input.append(o);
     }
-    input.value = p.default ?? p.enum[0];
+    input.value = p.default ?? '';
     label.textContent = name;
   } else {
     input = document.createElement('input');
@@ -163,7 +167,7 @@ function resetSettings() {
   for (const [name, p] of Object.entries(schema.properties)) {
     const el = $(`setting-${name}`);
     if (p.type === 'boolean') el.checked = p.default === true;
-    else el.value = p.default === undefined ? (Array.isArray(p.enum) ? p.enum[0] : '') : String(p.default);
+    else el.value = p.default === undefined ? '' : String(p.default);
   }
 }
 
