@@ -2,7 +2,8 @@
 
 Each check is what a person does: the settings form shows this server's defaults and limits; the
 Cornell box, uploaded through the page's file input, converges with its snapshot on screen, and
-both the image view and the 3D view show the red wall left of the green one; a slow job stops when
+both the image view and the 3D view show the red wall left of the green one (and, from the
+server's own scene.glb, look alike: same exposure and tone curve); a slow job stops when
 its Cancel button is pressed; a broken file shows the server's own reason; the page fits a phone's
 width; and the browser's console has no error. Screenshots go to SHOTS (default docs/).
 """
@@ -23,7 +24,7 @@ import urllib.request
 import uuid
 from pathlib import Path
 
-from PIL import Image
+from PIL import Image, ImageChops, ImageStat
 from selenium import webdriver
 from selenium.webdriver.chrome.service import Service
 from selenium.webdriver.common.by import By
@@ -38,6 +39,9 @@ CORNELL = ROOT / "scenes/cornell.gltf"
 PATIENCE = 120
 # The server's element cap, which the form must show as the limit.
 MAX_ELEMENTS = 60000
+# Most a channel of the 3D view may differ from the image view on average (of 255, see
+# view_difference): the two draw the same vertex values at different resolutions.
+SAME_VIEW = 4.0
 # Settings of the quick job and of the slow one (which is only ever cancelled).
 QUICK = {"elements": "3000", "hemicube": "64", "width": "256", "height": "256"}
 SLOW = {"elements": "16000", "hemicube": "128", "threshold": "0.000001", "width": "128", "height": "128"}
@@ -213,6 +217,14 @@ def wall_sides(path, what):
     return sum(red) / len(red) / w, sum(green) / len(green) / w
 
 
+def view_difference(a_path, b_path, size=64):
+    """Mean absolute difference of two screenshots, per channel in 0..255, both box-filtered to
+    size × size (the two views draw at different resolutions, so edges never match pixel for pixel)."""
+    a = Image.open(a_path).convert("RGB").resize((size, size), Image.BOX)
+    b = Image.open(b_path).convert("RGB").resize((size, size), Image.BOX)
+    return ImageStat.Stat(ImageChops.difference(a, b)).mean
+
+
 def check_form(page):
     schema = page.server.json("/v1/settings")
     page.wait("the settings form", lambda: page.d.find_elements(By.ID, "setting-elements"))
@@ -255,6 +267,12 @@ def check_cornell(page, stand_in):
         red, green = wall_sides(path, what)
         assert red < 0.5 < green, f"{what}: the red wall is at {red:.2f} and the green at {green:.2f} of the width"
         print(f"  {what}: red wall at {red:.2f}, green wall at {green:.2f} of the width ({path})")
+    if not stand_in:
+        # The baked file drawn by three.js with the exposure and tone curve its extras name looks
+        # as the PNG does: a wrong unit, exposure or curve shifts every pixel by tens of levels.
+        diff = view_difference(image, scene)
+        print(f"  3D view against the image view: mean difference {', '.join(f'{d:.1f}' for d in diff)} of 255 (R, G, B)")
+        assert max(diff) < SAME_VIEW, f"the 3D view does not look as the image does: {diff}"
     print(f"  upload to first snapshot on screen: {first_ms:.0f} ms; {job['progress']['shots']} shots, "
           f"{job['progress']['elements']} elements, snapshot {final}" + (" (3D view: stand-in scene.glb)" if stand_in else ""))
     errors = page.console_errors()
