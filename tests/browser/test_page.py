@@ -297,6 +297,29 @@ def check_cancel(page):
     assert not errors, f"console errors: {errors}"
 
 
+def check_split(page):
+    """A .gltf with its buffer in a file of its own, both picked at once (a name with a space, so
+    the page must match the scene's percent-encoded URI to the file): the job gets both."""
+    doc = json.loads(CORNELL.read_text())
+    data = base64.b64decode(doc["buffers"][0]["uri"].split(",", 1)[1])
+    doc["buffers"][0]["uri"] = "cornell%20data.bin"
+    page.set_settings(QUICK)
+    with tempfile.TemporaryDirectory() as tmp:
+        scene, buffer = Path(tmp) / "split.gltf", Path(tmp) / "cornell data.bin"
+        scene.write_text(json.dumps(doc))
+        buffer.write_bytes(data)
+        page.el("file-input").send_keys(f"{scene}\n{buffer}")
+        page.wait("the chosen files", lambda: page.text("chosen") == "split.gltf and 1 other file")
+        page.el("render").click()
+        page.wait("the split scene to converge", lambda: page.text("job-state") == "converged")
+    job = page.server.json(f"/v1/jobs/{page.job_id()}")
+    assert job["scene"]["file"] == "split.gltf", job["scene"]
+    assert job["scene"]["emitters"] > 0, job["scene"]
+    assert not page.el("problem").is_displayed(), page.text("problem")
+    errors = page.console_errors()
+    assert not errors, f"console errors: {errors}"
+
+
 def check_broken(page):
     broken = b"glTF\x02\x00\x00\x00\x10\x00\x00\x00not a scene at all"
     body, ctype = multipart("scene", "broken.glb", broken)
@@ -345,6 +368,7 @@ def main():
         checks = [("the settings form is the server's", check_form),
                   ("the Cornell box converges in both views", lambda p: check_cornell(p, no_route)),
                   ("cancel stops a slow job", check_cancel),
+                  ("a .gltf with its .bin picked together renders", check_split),
                   ("a broken file shows the server's reason", check_broken),
                   ("the page fits a phone", check_phone)]
         for name, check in checks:
