@@ -555,15 +555,26 @@ async fn settings_schema(State(st): State<Shared>) -> Json<SettingsSchema> {
     Json(SettingsSchema::of(&st.config.caps, st.config.max_solve_time))
 }
 
-/// A file of the web page, revalidated on every use (`no-cache`: a new binary may bring new bytes
-/// under the same name) and `304` while the browser's copy is current.
+/// A file of the web page, gzip-encoded where the browser accepts it, revalidated on every use
+/// (`no-cache`: a new binary may bring new bytes under the same name) and `304` while the
+/// browser's copy is current.
 async fn page_file(asset: &'static Asset, headers: HeaderMap) -> Response {
-    let tag = asset.etag();
-    if not_modified(&headers, tag) {
-        return not_modified_response(tag);
+    let accept = headers.get(header::ACCEPT_ENCODING).and_then(|v| v.to_str().ok()).map(str::to_owned);
+    // The first gzip request of a file encodes it: off the async threads.
+    let rep = tokio::task::spawn_blocking(move || asset.representation(accept.as_deref()))
+        .await
+        .unwrap_or_else(|_| asset.representation(None));
+    if not_modified(&headers, rep.etag) {
+        let mut res = not_modified_response(rep.etag);
+        set(&mut res, header::VARY, "accept-encoding");
+        return res;
     }
-    let mut res = ([(header::CONTENT_TYPE, asset.media_type())], asset.bytes).into_response();
-    set(&mut res, header::ETAG, tag);
+    let mut res = ([(header::CONTENT_TYPE, asset.media_type())], rep.bytes).into_response();
+    set(&mut res, header::ETAG, rep.etag);
+    set(&mut res, header::VARY, "accept-encoding");
+    if rep.gzip {
+        set(&mut res, header::CONTENT_ENCODING, "gzip");
+    }
     set(&mut res, header::CACHE_CONTROL, "no-cache");
     set(&mut res, header::X_CONTENT_TYPE_OPTIONS, "nosniff");
     if asset.media_type().starts_with("text/html") {

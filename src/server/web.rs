@@ -81,14 +81,77 @@ pub fn media_type(route: &str) -> &'static str {
 static TAGS: LazyLock<Vec<String>> =
     LazyLock::new(|| ASSETS.iter().map(|a| format!("\"{}\"", hex::encode(&Sha256::digest(a.bytes)[..16]))).collect());
 
+/// Each asset gzip-encoded (RFC 1952), in [`ASSETS`]' order, made once on first use: the page is
+/// mostly three.js's source, which gzip shrinks several-fold for a phone's connection.
+static GZIPPED: LazyLock<Vec<Vec<u8>>> = LazyLock::new(|| ASSETS.iter().map(|a| gzip(a.bytes)).collect());
+
+/// Strong ETags of the gzip representations: a representation's tag names its bytes (RFC 9110
+/// §8.8.3), so the encoded one has its own, the identity tag with `-gzip` inside the quotes.
+static GZIP_TAGS: LazyLock<Vec<String>> =
+    LazyLock::new(|| TAGS.iter().map(|t| format!("{}-gzip\"", t.trim_end_matches('"'))).collect());
+
+fn gzip(bytes: &[u8]) -> Vec<u8> {
+    use std::io::Write as _;
+    let mut e = flate2::write::GzEncoder::new(Vec::new(), flate2::Compression::best());
+    // Writing to a Vec cannot fail; were it to, the empty result serves the identity bytes.
+    e.write_all(bytes).and_then(|()| e.finish()).unwrap_or_default()
+}
+
+/// Whether an `Accept-Encoding` header value (RFC 9110 §12.5.3) accepts gzip: `gzip`, `x-gzip`
+/// or `*` listed with a non-zero quality, and gzip not refused by name.
+pub fn accepts_gzip(accept_encoding: &str) -> bool {
+    let mut named = None;
+    let mut any = false;
+    for item in accept_encoding.split(',') {
+        let mut parts = item.split(';').map(str::trim);
+        let coding = parts.next().unwrap_or("").to_ascii_lowercase();
+        let q = parts
+            .filter_map(|p| p.strip_prefix("q=").or_else(|| p.strip_prefix("Q=")))
+            .find_map(|v| v.trim().parse::<f64>().ok())
+            .unwrap_or(1.0);
+        match coding.as_str() {
+            "gzip" | "x-gzip" => named = Some(named.unwrap_or(false) || q > 0.0),
+            "*" => any = q > 0.0,
+            _ => {}
+        }
+    }
+    named.unwrap_or(any)
+}
+
+/// One representation of an asset: its bytes, their tag, and whether they are gzip-encoded.
+pub struct Representation {
+    pub bytes: &'static [u8],
+    pub etag: &'static str,
+    pub gzip: bool,
+}
+
 impl Asset {
+    fn index(&self) -> Option<usize> {
+        ASSETS.iter().position(|a| a.route == self.route)
+    }
+
     pub fn etag(&self) -> &'static str {
-        let i = ASSETS.iter().position(|a| a.route == self.route);
-        i.and_then(|i| TAGS.get(i)).map_or("\"\"", String::as_str)
+        self.index().and_then(|i| TAGS.get(i)).map_or("\"\"", String::as_str)
     }
 
     pub fn media_type(&self) -> &'static str {
         media_type(self.route)
+    }
+
+    /// The gzip-encoded representation where the client accepts it (and it is smaller), else
+    /// the bytes as they are.
+    pub fn representation(&'static self, accept_encoding: Option<&str>) -> Representation {
+        let identity = Representation { bytes: self.bytes, etag: self.etag(), gzip: false };
+        if !accept_encoding.is_some_and(accepts_gzip) {
+            return identity;
+        }
+        let encoded = self.index().and_then(|i| Some((GZIPPED.get(i)?, GZIP_TAGS.get(i)?)));
+        match encoded {
+            Some((bytes, etag)) if !bytes.is_empty() && bytes.len() < self.bytes.len() => {
+                Representation { bytes, etag, gzip: true }
+            }
+            _ => identity,
+        }
     }
 }
 
@@ -128,6 +191,31 @@ mod tests {
         assert_eq!(media_type("/ui/app.css"), "text/css; charset=utf-8");
         assert_eq!(media_type("/ui/cornell.gltf"), "model/gltf+json");
         assert_eq!(media_type("/ui/vendor/three/LICENSE"), "text/plain; charset=utf-8");
+    }
+
+    #[test]
+    fn gzip_is_accepted_as_the_header_says() {
+        for yes in ["gzip", "deflate, gzip;q=0.5", "br, x-gzip", "*", "GZIP", "gzip ; q=1.0", "*;q=0.1"] {
+            assert!(accepts_gzip(yes), "{yes}");
+        }
+        for no in ["", "identity", "br, deflate", "gzip;q=0", "*, gzip;q=0", "gzip; q=0.000", "*;q=0"] {
+            assert!(!accepts_gzip(no), "{no}");
+        }
+    }
+
+    #[test]
+    fn the_gzip_representation_decodes_to_the_file_and_has_its_own_tag() {
+        use std::io::Read as _;
+        let script = ASSETS.iter().find(|a| a.route.ends_with("three.core.js")).unwrap();
+        let r = script.representation(Some("gzip, br"));
+        assert!(r.gzip && r.bytes.len() < script.bytes.len() / 3);
+        assert_ne!(r.etag, script.etag());
+        let mut decoded = Vec::new();
+        flate2::read::GzDecoder::new(r.bytes).read_to_end(&mut decoded).unwrap();
+        assert!(decoded == script.bytes);
+        let plain = script.representation(Some("br"));
+        assert!(!plain.gzip && plain.bytes == script.bytes && plain.etag == script.etag());
+        assert!(!script.representation(None).gzip);
     }
 
     #[test]

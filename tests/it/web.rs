@@ -34,6 +34,32 @@ fn the_page_and_its_files_are_served_with_their_types_and_tags() {
         assert_eq!(again.status, 304, "{}", a.route);
         assert!(again.body.is_empty());
     }
+    // gzip where the browser accepts it: the same bytes once decoded, under a tag of their own,
+    // and 304 for that tag.
+    let mut plain_total = 0;
+    let mut gzip_total = 0;
+    for a in ASSETS {
+        let r = get_with(&s.url(a.route), "Accept-Encoding", "gzip, deflate, br");
+        assert_eq!(r.status, 200, "{}", a.route);
+        assert_eq!(r.header("vary").as_deref(), Some("accept-encoding"), "{}", a.route);
+        let tag = r.header("etag").unwrap();
+        let decoded = if r.header("content-encoding").as_deref() == Some("gzip") {
+            assert_ne!(tag, a.etag(), "{}: the gzip bytes need a tag of their own", a.route);
+            let mut out = Vec::new();
+            std::io::Read::read_to_end(&mut flate2::read::GzDecoder::new(&r.body[..]), &mut out).unwrap();
+            out
+        } else {
+            r.body.clone()
+        };
+        assert!(decoded == a.bytes, "{} decodes to other bytes", a.route);
+        plain_total += a.bytes.len();
+        gzip_total += r.body.len();
+        let again = get_with(&s.url(a.route), "If-None-Match", &tag);
+        // Without Accept-Encoding the gzip tag is not the current representation's.
+        assert_eq!(again.status, if tag == a.etag() { 304 } else { 200 }, "{}", a.route);
+    }
+    assert!(gzip_total * 3 < plain_total, "gzip: {gzip_total} of {plain_total} bytes");
+
     let page = get(&s.url("/"));
     let csp = page.header("content-security-policy").expect("the page has a security policy");
     assert!(csp.starts_with("default-src 'self';"), "{csp}");
