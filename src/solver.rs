@@ -115,6 +115,11 @@ pub fn overshoot_for(mean_reflectance: Rgb) -> f64 {
     1.0 + 0.6 * r * r
 }
 
+/// A converged solve goes on shooting back negative unshot power (left by overshooting) until what
+/// is left of it is below this fraction of the stopping threshold (× the emitted power): a
+/// receiver's error from it is at most that fraction of the emitted power it saw.
+const SETTLED: f64 = 0.1;
+
 /// Eyes are placed in the shooter's triangle shrunk by this factor about its centroid, keeping them
 /// well clear of neighbouring walls (an eye nearer a wall than the near plane would see through it).
 const JITTER_SHRINK: f64 = 0.8;
@@ -465,18 +470,25 @@ impl<'m> Solver<'m> {
         let past_deadline = || deadline.is_some_and(|d| Instant::now() >= d);
         loop {
             self.elapsed = start.elapsed();
-            if let Some(stop) = self.stop_before_shot(cancel, &past_deadline) {
-                return stop;
-            }
-            let interrupted = || cancel.is_cancelled() || past_deadline();
-            let shooter = match self.pick_shooter() {
-                Ok(Some(s)) => s,
-                Ok(None) => return StopReason::Converged,
-                Err(stop) => return stop,
+            // Converged: what overshooting handed out in advance is taken back before the answer
+            // stands (see `settle_shooter`).
+            let shooter = match self.stop_before_shot(cancel, &past_deadline) {
+                Some(StopReason::Converged) => match self.settle_shooter() {
+                    Some(p) => Shooter::Settle(p),
+                    None => return StopReason::Converged,
+                },
+                Some(stop) => return stop,
+                None => match self.pick_shooter() {
+                    Ok(Some(s)) => s,
+                    Ok(None) => return StopReason::Converged,
+                    Err(stop) => return stop,
+                },
             };
+            let interrupted = || cancel.is_cancelled() || past_deadline();
             let result = match shooter {
                 Shooter::Light(k) => self.shoot_light(k, &interrupted),
-                Shooter::Patch(p) => self.shoot(p, &interrupted),
+                Shooter::Patch(p) => self.shoot_with(p, self.omega, &interrupted),
+                Shooter::Settle(p) => self.shoot_with(p, 1.0, &interrupted),
             };
             self.elapsed = start.elapsed();
             if result.is_err() {
@@ -498,8 +510,42 @@ impl<'m> Solver<'m> {
         }
     }
 
-    /// One shot from patch `p`. On interruption nothing is changed.
+    /// The patch holding the most negative unshot power, while the negative unshot power in all
+    /// exceeds [`SETTLED`] × the threshold × the emitted power; `None` when settled.
+    ///
+    /// Overshooting (Feda & Purgathofer 1992) hands out ω ΔΦ and leaves (1 − ω) ΔΦ on the shooter
+    /// to be shot back later. Once the positive unshot power is below the threshold, that negative
+    /// remainder is light the receivers hold but should not: on two plates 1 m apart (emitter ρ =
+    /// 0, receiver ρ = 0.5) it left the receiver's mean radiosity 0.6 % high at the defaults. The
+    /// ambient term cannot take it back, since it spreads a correction evenly where the excess sat
+    /// exactly where the shooter's row put it. So the solve ends by shooting each such remainder
+    /// back with ω = 1 (which cannot overshoot again): `Σ |ΔΦ|` only falls, since a shot of `−x`
+    /// hands at most `ρ x` on, and the positive remainder is what the ambient term is for.
+    fn settle_shooter(&self) -> Option<PatchId> {
+        let mut negative = 0.0;
+        let mut worst = None;
+        let mut worst_power = 0.0;
+        for (i, u) in self.unshot.iter().enumerate() {
+            let p = u.sum();
+            if p < 0.0 {
+                negative -= p;
+                if -p > worst_power {
+                    worst_power = -p;
+                    worst = Some(PatchId(i as u32));
+                }
+            }
+        }
+        (negative > SETTLED * self.settings.threshold * self.emitted_scalar).then_some(worst).flatten()
+    }
+
+    /// One shot from patch `p` (with the solver's overshooting). On interruption nothing is
+    /// changed.
     pub fn shoot(&mut self, p: PatchId, interrupted: Interrupt<'_>) -> Result<Coverage, Interrupted> {
+        self.shoot_with(p, self.omega, interrupted)
+    }
+
+    /// One shot from patch `p` handing out `omega` × its unshot power.
+    fn shoot_with(&mut self, p: PatchId, omega: f64, interrupted: Interrupt<'_>) -> Result<Coverage, Interrupted> {
         let i = p.index();
         let [a, b, t] = shot_randoms(self.settings.seed, self.shots);
         let ((point, normal), turn) = if self.settings.randomize {
@@ -512,7 +558,7 @@ impl<'m> Solver<'m> {
         };
         // Overshooting: hand out ω times the unshot power, leaving (1 − ω) of it (negative for
         // ω > 1) to be taken back by a later shot of this patch.
-        let shot = self.unshot[i] * self.omega;
+        let shot = self.unshot[i] * omega;
         let member_power = self.spread_over_members(p);
         let resolution = self.resolution_for(shot.sum().abs());
         let patch_shot = PatchShot {
@@ -662,11 +708,13 @@ pub struct LastShot<'a> {
     pub row: &'a [(crate::mesh::ElementId, f64)],
 }
 
-/// What shoots: a patch, or a point light not shot yet.
+/// What shoots: a patch, a point light not shot yet, or a patch taking back what overshooting
+/// handed out in advance (after convergence, without overshooting).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 enum Shooter {
     Patch(PatchId),
     Light(usize),
+    Settle(PatchId),
 }
 
 #[cfg(test)]

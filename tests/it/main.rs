@@ -1,5 +1,6 @@
 //! Integration tests: one binary, a module per subject.
 
+mod accuracy;
 mod analytic;
 mod bombs;
 mod cancel;
