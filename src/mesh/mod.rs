@@ -107,8 +107,10 @@ pub struct Element {
 
 /// A group of coplanar elements of one surface side that shoots as one (substructuring, Cohen,
 /// Greenberg, Immel & Brock 1986): one hemicube at its centroid distributes its unshot power to the
-/// elements, which receive individually. Emitting elements are patches of their own, so direct light
-/// and its penumbrae keep the element resolution.
+/// elements, which receive individually. Emitters are grouped like every other surface, so the
+/// shot count follows the patch count, unless a group would carry more than [`STRONG_EMITTER`] of
+/// the emitted power: its elements then shoot alone, so strong direct light and its penumbrae keep
+/// the element resolution.
 #[derive(Clone, Copy, Debug)]
 pub struct Patch {
     /// Area-weighted centroid, metres.
@@ -190,6 +192,17 @@ pub struct MeshSettings {
     /// budget of 20 000 gives 16 882 elements and 1.78–1.81 % (seeds 0–2).
     pub contacts: bool,
 }
+
+/// A group of elements that would shoot more than this fraction of the scene's emitted power
+/// shoots element by element instead. Such a shot carries the direct light that decides the
+/// picture, and one eye for the group turns its penumbrae into the hard shadows of a few point
+/// lights: on the Cornell box (`hemirad render --width 256 --height 256`, 16 882 elements, the
+/// light's 128 elements in 8 groups) grouping them raised the image error off the light against
+/// the path tracer from 1.50 % to 2.10 %. Weak emitters (two facing plates, 512 groups of the
+/// emitting plate) keep the grouping and its eightfold fewer shots. The solver renders shots above
+/// the same fraction at twice the hemicube resolution
+/// ([`crate::solver::DEFAULT_STRONG_SHOT`]).
+pub const STRONG_EMITTER: f64 = 5e-3;
 
 /// Default elements per shooting patch: 16 (patch edges four times the element edges). On the
 /// Cornell box at 13 440 elements it takes 3 043 shots (2.4 s) to 1 % unshot where element shooting
@@ -524,16 +537,29 @@ fn cluster_tags(tris: &mut [Tri], positions: &[DVec3], per_patch: usize) {
     }
 }
 
-/// Groups elements into shooting patches by refinement tag and side; emitters stay single.
+/// Groups elements into shooting patches by refinement tag and side, except that the elements of
+/// a group emitting more than [`STRONG_EMITTER`] of the scene's emitted power are patches of their
+/// own.
 fn make_patches(elements: &mut [Element], tris: &[Tri]) -> (Vec<Patch>, Vec<u32>) {
+    let key = |el: &Element| (tris[el.face as usize].tag, el.side);
+    let mut emitted: HashMap<(u32, Side), f64> = HashMap::new();
+    let mut total = 0.0;
+    for el in elements.iter() {
+        let power = el.emission.over_area(el.area).sum();
+        if power > 0.0 {
+            *emitted.entry(key(el)).or_default() += power;
+            total += power;
+        }
+    }
     let mut index: HashMap<(u32, Side), u32> = HashMap::new();
     let mut members: Vec<Vec<u32>> = Vec::new();
     for (e, el) in elements.iter_mut().enumerate() {
-        let p = if el.emission.max_channel() > 0.0 {
+        let strong = emitted.get(&key(el)).is_some_and(|&p| p > STRONG_EMITTER * total);
+        let p = if strong {
             members.push(Vec::new());
             (members.len() - 1) as u32
         } else {
-            *index.entry((tris[el.face as usize].tag, el.side)).or_insert_with(|| {
+            *index.entry(key(el)).or_insert_with(|| {
                 members.push(Vec::new());
                 (members.len() - 1) as u32
             })

@@ -70,3 +70,48 @@ fn plates_at_the_defaults_match_the_closed_form() {
         assert!(s.energy.unshot.sum() >= 0.0, "over-shot power left: {:?}", s.energy.unshot);
     }
 }
+
+/// Per surface: (elements, shooting patches), both sides counted.
+fn patches_per_surface(mesh: &hemirad::mesh::Mesh) -> Vec<(usize, usize)> {
+    let mut out = vec![(0, std::collections::BTreeSet::new()); mesh.surfaces.len()];
+    for e in &mesh.elements {
+        let s = &mut out[e.surface as usize];
+        s.0 += 1;
+        s.1.insert(e.patch);
+    }
+    out.into_iter().map(|(n, p)| (n, p.len())).collect()
+}
+
+/// Shooting patches hold about `patch_elements` elements on every surface, emitters included
+/// (emitting elements used to shoot one by one: 8 192 of the plates' 8 704 patches).
+#[test]
+fn patches_hold_their_size_on_every_surface() {
+    let cornell =
+        hemirad::scene::load_slice(hemirad::DEFAULT_SCENE, &hemirad::scene::NoExternal, "cornell", &Default::default())
+            .expect("the built-in scene loads");
+    let settings = Settings::default();
+    for (name, scene) in [("plates", plates(false)), ("cornell", cornell)] {
+        let cancel = CancelToken::new();
+        let prepared = pipeline::prepare(scene, &settings, &Caps::default(), 0.0, &cancel).expect("prepares");
+        let mesh = &prepared.model.mesh;
+        let per = settings.patch_elements as f64;
+        println!("{name}: {} elements, {} patches", mesh.elements.len(), mesh.patches.len());
+        for (s, (n, p)) in patches_per_surface(mesh).into_iter().enumerate() {
+            let want = n as f64 / per;
+            println!("  surface {s}: {n} elements in {p} patches ({:.2}× elements / patch-elements)", p as f64 / want);
+            // A light carrying more than `STRONG_EMITTER` of the power per group shoots element by
+            // element (the Cornell box's); the plates' emitter does not.
+            let strong = name == "cornell"
+                && mesh.elements.iter().any(|e| e.surface as usize == s && e.emission.max_channel() > 0.0);
+            if strong {
+                assert_eq!(p, n, "{name} surface {s}: the strong light's elements shoot alone");
+                continue;
+            }
+            // Measured 1.00× everywhere but the Cornell floor (1.12×: cut around the blocks).
+            assert!(
+                p as f64 <= 1.5 * want && p as f64 >= want / 1.5,
+                "{name} surface {s}: {p} patches of {n} elements"
+            );
+        }
+    }
+}
