@@ -16,6 +16,13 @@
 //! constraints. A segment end on an input edge is shared, by parameter along that edge, with the
 //! triangle on the other side, which is re-triangulated with it too: the result has no T-vertices
 //! (the refinement that follows needs a conforming mesh).
+//!
+//! Slivers of the input (a triangle [`SLIVER_ASPECT`] times longer than high, as CAD exports leave
+//! them around a stray vertex) seed regions the same way, with no segment: the constrained
+//! Delaunay triangulation of the region's outline leaves out the vertices inside it, so the stray
+//! vertex and its slivers go. Bisection cannot mend a sliver (its children are as thin), and a
+//! sliver's elements, thin and short of hemicube pixels, come out noisy and pull the smoothed
+//! vertex values along them off.
 
 use super::refine::Tri;
 use glam::DVec3;
@@ -30,11 +37,26 @@ const SNAP: f64 = 1e-7;
 /// instead of being entered in the grid (a floor under many small objects).
 const MAX_CELLS_PER_TRIANGLE: usize = 4096;
 
+/// A triangle whose longest edge is more than this many times its height over that edge is a
+/// sliver. Triangles of ordinary meshes (a right isosceles one: 2; half a 10:1 strip: 10) stay well
+/// below it.
+pub const SLIVER_ASPECT: f64 = 100.0;
+
+/// Whether a triangle with corners `p` is a sliver ([`SLIVER_ASPECT`]).
+fn is_sliver(p: [DVec3; 3]) -> bool {
+    let area2 = (p[1] - p[0]).cross(p[2] - p[0]).length();
+    let longest2 = p[0].distance_squared(p[1]).max(p[1].distance_squared(p[2])).max(p[2].distance_squared(p[0]));
+    // Longest edge over its height: L / (2A / L) = L² / 2A.
+    longest2 > SLIVER_ASPECT * area2
+}
+
 /// Counts for reports.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct ContactStats {
     /// Input triangles cut along a contact.
     pub cut: usize,
+    /// Slivers re-triangulated with their region (no contact).
+    pub slivers: usize,
     /// Input triangles re-triangulated only to share a neighbour's new edge point.
     pub stitched: usize,
     /// Triangles out, in place of the `cut + stitched` in.
@@ -143,7 +165,9 @@ pub fn conform(
             cuts[b].push(s);
         }
     }
-    if cuts.iter().all(Vec::is_empty) {
+    let seeds: Vec<bool> =
+        cuts.iter().zip(tris).map(|(c, t)| !c.is_empty() || is_sliver(t.v.map(|i| positions[i as usize]))).collect();
+    if !seeds.contains(&true) {
         return Some((tris.to_vec(), ContactStats::default()));
     }
 
@@ -158,7 +182,7 @@ pub fn conform(
         })
         .collect();
 
-    let region = regions(positions, tris, &planes, &segments, snap);
+    let region = regions(positions, tris, &planes, &seeds, snap);
     let mut stats = ContactStats::default();
     let mut out = Vec::with_capacity(tris.len() + 16 * cuts.iter().filter(|c| !c.is_empty()).count());
     let regions_count = region.iter().filter(|&&r| r != NO_REGION).map(|&r| r as usize + 1).max().unwrap_or(0);
@@ -190,6 +214,8 @@ pub fn conform(
         let cut = group.iter().any(|&i| !segments[i].is_empty());
         if cut {
             stats.cut += group.iter().filter(|&&i| !segments[i].is_empty()).count();
+        } else if group.iter().any(|&i| seeds[i]) {
+            stats.slivers += group.iter().filter(|&&i| seeds[i]).count();
         } else {
             stats.stitched += 1;
         }
@@ -209,11 +235,11 @@ const MAX_REGION: usize = 256;
 
 const NO_REGION: u32 = u32::MAX;
 
-/// Groups each cut triangle with its edge-neighbours in the same plane, of the same surface and
-/// with the same affine attributes (texture coordinates, authored normals), up to [`MAX_REGION`]
-/// triangles: they are re-triangulated as one polygon, so a cut near a shared edge does not leave
-/// a sliver along it (as it would if each triangle were re-triangulated alone).
-fn regions(positions: &[DVec3], tris: &[Tri], planes: &[Plane], segments: &[Vec<[End; 2]>], snap: f64) -> Vec<u32> {
+/// Groups each seed (a cut triangle or a sliver) with its edge-neighbours in the same plane, of
+/// the same surface and with the same affine attributes (texture coordinates, authored normals), up
+/// to [`MAX_REGION`] triangles: they are re-triangulated as one polygon, so a cut near a shared
+/// edge does not leave a sliver along it (as it would if each triangle were re-triangulated alone).
+fn regions(positions: &[DVec3], tris: &[Tri], planes: &[Plane], seeds: &[bool], snap: f64) -> Vec<u32> {
     let mut by_edge: HashMap<(u32, u32), Vec<u32>> = HashMap::new();
     for (k, t) in tris.iter().enumerate() {
         for i in 0..3 {
@@ -224,7 +250,7 @@ fn regions(positions: &[DVec3], tris: &[Tri], planes: &[Plane], segments: &[Vec<
     let mut region = vec![NO_REGION; tris.len()];
     let mut next = 0u32;
     for seed in 0..tris.len() {
-        if segments[seed].is_empty() || region[seed] != NO_REGION {
+        if !seeds[seed] || region[seed] != NO_REGION {
             continue;
         }
         region[seed] = next;

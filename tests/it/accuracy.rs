@@ -115,3 +115,104 @@ fn patches_hold_their_size_on_every_surface() {
         }
     }
 }
+
+/// A quad `origin + s u + t v` as glTF corners, front along u × v.
+fn corners(o: [f32; 3], u: [f32; 3], v: [f32; 3]) -> [[f32; 3]; 4] {
+    let add = |a: [f32; 3], b: [f32; 3]| [a[0] + b[0], a[1] + b[1], a[2] + b[2]];
+    [o, add(o, u), add(add(o, u), v), add(o, v)]
+}
+
+/// The quad as two triangles, or (`sliver`) as a 1000:1 sliver along its diagonal with two
+/// triangles beside it, plus four zero-area triangles (two collinear, two with a repeated corner),
+/// as CAD exports leave them.
+fn quad_mesh(c: [[f32; 3]; 4], sliver: bool) -> (Vec<[f32; 3]>, Vec<u32>) {
+    let mut p = c.to_vec();
+    if !sliver {
+        return (p, vec![0, 1, 2, 0, 2, 3]);
+    }
+    let lerp = |a: [f32; 3], b: [f32; 3], t: f32| [0, 1, 2].map(|k| a[k] + (b[k] - a[k]) * t);
+    let mid = lerp(c[0], c[2], 0.5);
+    let diag = (0..3).map(|k| (c[2][k] - c[0][k]).powi(2)).sum::<f32>().sqrt();
+    let to_c3 = (0..3).map(|k| (c[3][k] - mid[k]).powi(2)).sum::<f32>().sqrt();
+    // P is 1/1000 of the diagonal off its midpoint, towards corner 3.
+    p.push(lerp(mid, c[3], diag / 1000.0 / to_c3)); // 4
+    p.push(mid); // 5
+    p.push(lerp(c[0], c[1], 0.5)); // 6
+    let idx = vec![
+        0, 1, 2, // the other half
+        0, 2, 4, // the sliver
+        0, 4, 3, 4, 2, 3, // beside it
+        0, 5, 2, // zero area: collinear, along the diagonal
+        0, 6, 1, // zero area: collinear, along an edge
+        1, 1, 2, // repeated corners
+        3, 0, 3,
+    ];
+    (p, idx)
+}
+
+/// A 1 m room seen from inside with a ceiling light, a table top and a picture hung in front of
+/// the back wall, and a camera by the front wall; with `slivers` the table top and the picture
+/// are triangulated badly ([`quad_mesh`]). Neither touches another surface, so no contact cut
+/// re-triangulates them on its way.
+fn room_gltf(slivers: bool) -> String {
+    let wall = |name: &'static str, c: [[f32; 3]; 4], bad: bool, color: [f32; 3]| {
+        let (p, i) = quad_mesh(c, bad);
+        Obj { base_color: color, ..Obj::new(name, p, i) }
+    };
+    let objects = vec![
+        wall("floor", corners([0.0, 0.0, 0.0], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0]), false, [0.7, 0.7, 0.7]),
+        wall("back", corners([0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]), false, [0.6, 0.6, 0.6]),
+        wall("table", corners([0.25, 0.35, 0.3], [0.0, 0.0, 0.4], [0.5, 0.0, 0.0]), slivers, [0.8, 0.6, 0.4]),
+        wall("picture", corners([0.2, 0.4, 0.01], [0.6, 0.0, 0.0], [0.0, 0.4, 0.0]), slivers, [0.3, 0.4, 0.8]),
+        wall("ceiling", corners([0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]), false, [0.7, 0.7, 0.7]),
+        wall("left", corners([0.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]), false, [0.7, 0.2, 0.2]),
+        wall("right", corners([1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, 1.0, 0.0]), false, [0.2, 0.7, 0.2]),
+        wall("front", corners([0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [1.0, 0.0, 0.0]), false, [0.5, 0.5, 0.5]),
+        Obj {
+            emission: [1.0; 3],
+            strength: Some(8.0),
+            base_color: [0.0; 3],
+            ..wall("light", corners([0.35, 0.99, 0.35], [0.3, 0.0, 0.0], [0.0, 0.0, 0.3]), false, [0.0; 3])
+        },
+    ];
+    gltf_json(&objects, Some([0.5, 0.5, 0.98]))
+}
+
+/// Renders `gltf` at the default settings (but `seed`), 128 × 128.
+fn render_room(gltf: &str, seed: u64) -> (hemirad::render::LinearImage, Solved) {
+    let scene =
+        hemirad::scene::load_slice(gltf.as_bytes(), &hemirad::scene::NoExternal, "room.gltf", &Default::default())
+            .expect("the room loads");
+    let settings = Settings { width: Some(128), height: Some(128), seed, ..Settings::default() };
+    let cancel = CancelToken::new();
+    let prepared = pipeline::prepare(scene, &settings, &Caps::default(), 0.0, &cancel).expect("prepares");
+    let solved = pipeline::solve(&prepared, &cancel, &mut hemirad::solver::Quiet);
+    (prepared.render(&solved.model, &solved.display, None), solved)
+}
+
+/// A 1000:1 sliver and zero-area triangles in a surface that touches nothing render as the plain
+/// quad does: they used to put the room 2.76 % (relative L2, all pixels) away from its twin.
+#[test]
+fn slivers_and_zero_area_triangles_render_like_plain_quads() {
+    let (plain, a) = render_room(&room_gltf(false), 0);
+    let (bad, b) = render_room(&room_gltf(true), 0);
+    let err = hemirad::metrics::relative_l2(&bad, &plain, None).expect("same size");
+    let total =
+        |im: &hemirad::render::LinearImage| im.pixels.iter().map(|p| f64::from(p[0] + p[1] + p[2])).sum::<f64>();
+    println!("room: pixel sums {} and {}", total(&plain), total(&bad));
+    let off: Vec<bool> = plain.pixels.iter().map(|p| p[0] < 2.0).collect();
+    let off_err = hemirad::metrics::relative_l2(&bad, &plain, Some(&off)).expect("same size");
+    println!("room: off the light {:.3} %", off_err * 100.0);
+    println!(
+        "room: plain {} elements / {} patches, slivers {} elements / {} patches ({:?}): relative L2 {:.3} %",
+        a.model.mesh.elements.len(),
+        a.model.mesh.patches.len(),
+        b.model.mesh.elements.len(),
+        b.model.mesh.patches.len(),
+        b.model.mesh.stats.contact,
+        err * 100.0
+    );
+    assert_eq!(b.model.mesh.stats.contact.slivers, 4, "the slivers were not re-triangulated");
+    // The target: within what the solve's own noise changes.
+    assert!(err < 0.005, "relative L2 {err}");
+}
