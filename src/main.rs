@@ -18,6 +18,8 @@ enum Command {
     Render(cli::render::RenderArgs),
     /// Run the HTTP render service (jobs API, progressive snapshots, metrics).
     Serve(cli::serve::ServeArgs),
+    /// Claim jobs from a shared database (--database) and solve them; serves health and metrics only.
+    Worker(cli::serve::ServeArgs),
     /// Exit 0 if the local service answers GET /healthz with 200 (for container health checks).
     Healthcheck(cli::serve::HealthcheckArgs),
 }
@@ -27,6 +29,7 @@ fn main() -> std::process::ExitCode {
     let result = match cli.command {
         Command::Render(args) => cli::render::run(args),
         Command::Serve(args) => cli::serve::run(args),
+        Command::Worker(args) => cli::serve::worker(args),
         Command::Healthcheck(args) => cli::serve::healthcheck(args),
     };
     match result {

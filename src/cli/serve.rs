@@ -56,6 +56,27 @@ pub struct ServeArgs {
     /// the same results and runs again the jobs it was solving (default: in memory only).
     #[arg(long, env = "HEMIRAD_DATA_DIR")]
     data_dir: Option<PathBuf>,
+    /// Keep jobs in this PostgreSQL database and share them with every API node and worker using
+    /// it (a libpq URL: postgres://user:password@host/db, or postgresql:///db?host=/socket/dir);
+    /// takes precedence over --data-dir.
+    #[arg(long, env = "HEMIRAD_DATABASE_URL")]
+    database: Option<String>,
+    /// Only serve the API: solve no jobs here (workers and other nodes on the database do).
+    #[arg(long, env = "HEMIRAD_NO_SOLVE")]
+    no_solve: bool,
+    /// With --database: how long a worker's claim on a job lasts without renewal (renewed every
+    /// quarter of it); a worker that dies costs its jobs about this long.
+    #[arg(long, env = "HEMIRAD_LEASE", default_value = "10s", value_parser = parse_duration)]
+    lease: Duration,
+    /// With --database: lost leases (crashed or cut-off workers) after which a job fails.
+    #[arg(long, env = "HEMIRAD_MAX_ATTEMPTS", default_value_t = config::DEFAULT_MAX_ATTEMPTS)]
+    max_attempts: u32,
+    /// With --database: least time between two snapshots of a running job stored for other nodes.
+    #[arg(long, env = "HEMIRAD_SNAPSHOT_STORE_INTERVAL", default_value = "2s", value_parser = parse_duration)]
+    snapshot_store_interval: Duration,
+    /// With --database: connections this process keeps to the database.
+    #[arg(long, env = "HEMIRAD_DATABASE_CONNECTIONS", default_value_t = config::DEFAULT_DATABASE_CONNECTIONS)]
+    database_connections: u32,
     /// Most triangles in an uploaded scene (422 beyond it).
     #[arg(long, env = "HEMIRAD_MAX_TRIANGLES", default_value_t = config::DEFAULT_MAX_TRIANGLES)]
     max_triangles: u64,
@@ -126,6 +147,12 @@ impl ServeArgs {
             shutdown_timeout: self.shutdown_timeout,
             image_cache_bytes: self.image_cache,
             data_dir: self.data_dir.clone(),
+            database: self.database.clone(),
+            solve: !self.no_solve,
+            lease: self.lease,
+            max_attempts: self.max_attempts,
+            snapshot_store_interval: self.snapshot_store_interval,
+            database_connections: self.database_connections,
             max_gltf_objects: self.max_gltf_objects,
             ..d
         };
@@ -182,7 +209,25 @@ async fn shutdown_signal() {
     }
 }
 
+/// Where jobs are kept, for the startup line (a database URL without its password).
+fn storage(config: &Config) -> String {
+    if let Some(url) = &config.database {
+        let shown = url.split_once('@').map_or(url.as_str(), |(_, host)| host);
+        return format!("database {shown}");
+    }
+    config.data_dir.as_ref().map_or("(none: jobs in memory)".to_owned(), |d| d.display().to_string())
+}
+
 pub fn run(args: ServeArgs) -> Result<()> {
+    run_as(args, false)
+}
+
+/// `hemirad worker`: the same flags; claims and solves jobs from `--database`, serves no API.
+pub fn worker(args: ServeArgs) -> Result<()> {
+    run_as(args, true)
+}
+
+fn run_as(args: ServeArgs, worker: bool) -> Result<()> {
     init_logging(args.log_format);
     let config = args.config();
     let runtime = tokio::runtime::Builder::new_multi_thread()
@@ -191,16 +236,19 @@ pub fn run(args: ServeArgs) -> Result<()> {
         .build()
         .context("cannot start the async runtime")?;
     runtime.block_on(async {
-        let server = Server::bind(config.clone()).await?;
+        let server =
+            if worker { Server::bind_worker(config.clone()).await? } else { Server::bind(config.clone()).await? };
         let addr = server.local_addr()?;
-        tracing::info!(
-            %addr,
-            workers = config.workers,
-            queue = config.queue,
-            max_body = config.max_body_bytes,
-            data_dir = config.data_dir.as_ref().map_or("(none: jobs in memory)".to_owned(), |d| d.display().to_string()),
-            "hemirad serving; submit with POST http://{addr}/v1/jobs"
-        );
+        let (workers, store) = (config.workers, storage(&config));
+        if worker {
+            tracing::info!(%addr, workers, store, "hemirad worker ready; health at http://{addr}/healthz");
+        } else {
+            let (queue, max_body, solve) = (config.queue, config.max_body_bytes, config.solve);
+            tracing::info!(
+                %addr, workers, queue, max_body, solve, store,
+                "hemirad serving; submit with POST http://{addr}/v1/jobs"
+            );
+        }
         server.run(shutdown_signal()).await?;
         anyhow::Ok(())
     })?;

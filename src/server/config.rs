@@ -66,6 +66,17 @@ pub const DEFAULT_SHUTDOWN_TIMEOUT_SECS: u64 = 8;
 pub const DEFAULT_IMAGE_CACHE_BYTES: usize = 64 << 20;
 /// `Retry-After` advised when the queue is full, seconds.
 pub const DEFAULT_RETRY_AFTER_SECS: u64 = 5;
+/// A worker's lease on a job it claimed from a shared database, seconds: renewed every quarter of
+/// it, so a worker that dies costs its job about this long before another worker takes it over.
+pub const DEFAULT_LEASE_SECS: u64 = 10;
+/// Times a job's lease may run out (its worker died or lost the database) before the job fails:
+/// a scene that crashes every worker that solves it must not take the farm down one by one.
+pub const DEFAULT_MAX_ATTEMPTS: u32 = 3;
+/// Least time between two snapshots a worker keeps in the shared database for one job, seconds:
+/// each is the job's per-element values and its default image.
+pub const DEFAULT_SNAPSHOT_STORE_SECS: u64 = 2;
+/// Connections each process keeps to the shared database.
+pub const DEFAULT_DATABASE_CONNECTIONS: u32 = 8;
 
 /// Everything the service needs to know to run.
 #[derive(Clone, Debug)]
@@ -106,6 +117,19 @@ pub struct Config {
     pub retry_after: Duration,
     /// Where jobs and results are kept across restarts; `None`: in memory only.
     pub data_dir: Option<PathBuf>,
+    /// A PostgreSQL URL: jobs are kept in the database and claimed from it by every process that
+    /// solves (API nodes and workers sharing it). Takes precedence over `data_dir`.
+    pub database: Option<String>,
+    /// Whether this process solves jobs (an API node started with `--no-solve` does not).
+    pub solve: bool,
+    /// A claimed job's lease (renewed every quarter of it).
+    pub lease: Duration,
+    /// Lost leases after which a job fails.
+    pub max_attempts: u32,
+    /// Least time between two snapshots of one job kept in the shared database.
+    pub snapshot_store_interval: Duration,
+    /// Connections to the shared database.
+    pub database_connections: u32,
     /// Faults injected by tests.
     pub faults: Faults,
 }
@@ -175,6 +199,12 @@ impl Default for Config {
             image_cache_bytes: DEFAULT_IMAGE_CACHE_BYTES,
             retry_after: Duration::from_secs(DEFAULT_RETRY_AFTER_SECS),
             data_dir: None,
+            database: None,
+            solve: true,
+            lease: Duration::from_secs(DEFAULT_LEASE_SECS),
+            max_attempts: DEFAULT_MAX_ATTEMPTS,
+            snapshot_store_interval: Duration::from_secs(DEFAULT_SNAPSHOT_STORE_SECS),
+            database_connections: DEFAULT_DATABASE_CONNECTIONS,
             faults: Faults::default(),
         }
     }
@@ -214,6 +244,12 @@ impl Config {
         }
         if self.max_solve_time.is_zero() {
             return Err("the solve time limit must be positive".into());
+        }
+        if self.lease < Duration::from_millis(400) {
+            return Err("the lease must be at least 400ms (it is renewed every quarter of it)".into());
+        }
+        if self.max_attempts == 0 {
+            return Err("max_attempts must be at least 1".into());
         }
         Ok(())
     }

@@ -188,6 +188,11 @@ impl Renderer {
         .map_err(|e| ApiError::Internal(format!("a render task failed: {e}")))
     }
 
+    /// The output cached under `tag`, if any.
+    pub fn cached(&self, tag: &str) -> Option<Bytes> {
+        self.cache().get(tag)
+    }
+
     /// The encoded `variant` of `snap`, from the cache or freshly made.
     pub async fn output(
         &self,

@@ -26,6 +26,15 @@ impl JobId {
     pub fn parse(s: &str) -> Option<JobId> {
         Uuid::try_parse(s).ok().map(JobId)
     }
+
+    /// The UUID, as a database column holds it.
+    pub fn uuid(self) -> Uuid {
+        self.0
+    }
+
+    pub fn from_uuid(id: Uuid) -> JobId {
+        JobId(id)
+    }
 }
 
 impl Default for JobId {
@@ -169,6 +178,9 @@ pub struct JobRecord {
 pub fn attempt_base(attempt: u32) -> u64 {
     u64::from(attempt) << 32
 }
+
+/// Why a job a client cancelled ended.
+pub const CANCEL_REASON: &str = "cancelled by request";
 
 /// Why a job that a server stopped for shutdown, and that no store keeps for later, ended.
 pub const SHUTDOWN_REASON: &str = "the server shut down";

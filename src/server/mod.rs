@@ -15,6 +15,10 @@
 //!   implementation, which keeps records only; [`disk`] — the one behind `--data-dir` (atomic,
 //!   sealed files, recovery and migration at startup); [`job`] — ids, states, transitions,
 //!   records, snapshots, submissions and results.
+//! * [`queue`] — a queue shared by several processes ([`JobQueue`](queue::JobQueue): claims,
+//!   leases, cancel requests, events) and the feed that follows jobs other processes run; [`pg`]
+//!   — the store and queue on PostgreSQL behind `--database`; [`worker`] — `hemirad worker`, a
+//!   process that only solves.
 //! * [`images`] — every output format of a snapshot, made on request and cached; [`events`] — SSE.
 //! * [`metrics`] — Prometheus counters; [`config`] — every limit, with its default.
 //!
@@ -31,17 +35,22 @@ pub mod job;
 pub mod live;
 pub mod manager;
 pub mod metrics;
+pub mod pg;
+pub mod queue;
+pub mod remote;
 pub mod routes;
 pub mod solve;
 pub mod store;
 pub mod upload;
 pub mod wire;
+pub mod worker;
 
 pub use config::Config;
 pub use routes::app;
 
 use job::JobRecord;
 use live::LiveCache;
+use queue::JobQueue;
 use std::future::{Future, IntoFuture};
 use std::net::SocketAddr;
 use std::sync::{Arc, OnceLock};
@@ -81,8 +90,19 @@ pub enum ServerError {
     },
     #[error("data directory: {0}")]
     DataDir(String),
+    #[error("database: {0}")]
+    Database(String),
     #[error(transparent)]
     Io(#[from] std::io::Error),
+}
+
+/// The stores a server runs on.
+pub struct Stores {
+    pub store: Arc<dyn Persistence>,
+    /// The queue shared with other processes, when the store is a shared database.
+    pub queue: Option<Arc<dyn JobQueue>>,
+    /// Jobs to run again in this process (those a previous one left unfinished).
+    pub requeue: Vec<Arc<JobRecord>>,
 }
 
 impl AppState {
@@ -99,6 +119,12 @@ impl AppState {
         store: Arc<dyn Persistence>,
         requeue: Vec<Arc<JobRecord>>,
     ) -> Result<Shared, ServerError> {
+        AppState::with_stores(config, Stores { store, queue: None, requeue })
+    }
+
+    /// State over the stores [`open_store`] opened.
+    pub fn with_stores(config: Config, stores: Stores) -> Result<Shared, ServerError> {
+        let Stores { store, queue, requeue } = stores;
         config.validate().map_err(ServerError::Config)?;
         let config = Arc::new(config);
         let metrics = Arc::new(metrics::Metrics::new());
@@ -114,6 +140,7 @@ impl AppState {
             renderer: renderer.clone(),
             imports: imports.clone(),
             shutdown: shutdown.clone(),
+            queue,
         })
         .map_err(ServerError::Config)?;
         manager.requeue(requeue);
@@ -131,11 +158,26 @@ impl AppState {
     }
 }
 
-/// Opens the store `config` asks for: in memory, or the data directory (migrated and recovered
-/// off the async threads). Returns it with the jobs it holds as queued, to run again.
-pub async fn open_store(config: &Config) -> Result<(Arc<dyn Persistence>, Vec<Arc<JobRecord>>), ServerError> {
+/// Opens the store `config` asks for: the shared database (migrated to this version's schema),
+/// in memory, or the data directory (migrated and recovered off the async threads). Returns it
+/// with the jobs it holds as queued, to run again here (none with a shared database: they are
+/// claimed from it).
+pub async fn open_store(config: &Config) -> Result<Stores, ServerError> {
+    if let Some(url) = &config.database {
+        let opts = pg::PgOptions {
+            max_jobs: config.max_jobs,
+            queue: config.queue,
+            node: pg::node_name(),
+            connections: config.database_connections,
+            connect_wait: DATABASE_WAIT,
+        };
+        let t = Instant::now();
+        let store = Arc::new(pg::PgStore::connect(url, opts).await.map_err(|e| ServerError::Database(e.0))?);
+        tracing::info!(node = store.node(), ms = t.elapsed().as_millis() as u64, "database ready");
+        return Ok(Stores { store: store.clone(), queue: Some(store), requeue: Vec::new() });
+    }
     let Some(dir) = config.data_dir.clone() else {
-        return Ok((Arc::new(MemoryStore::new(config.max_jobs)), Vec::new()));
+        return Ok(Stores { store: Arc::new(MemoryStore::new(config.max_jobs)), queue: None, requeue: Vec::new() });
     };
     let (capacity, faults) = (config.max_jobs, config.faults.clone());
     let t = Instant::now();
@@ -159,13 +201,18 @@ pub async fn open_store(config: &Config) -> Result<(Arc<dyn Persistence>, Vec<Ar
     );
     let store: Arc<dyn Persistence> = Arc::new(store);
     let queued = store.queued().await.map_err(|e| ServerError::DataDir(e.0))?;
-    Ok((store, queued))
+    Ok(Stores { store, queue: None, requeue: queued })
 }
+
+/// How long startup waits for the shared database to answer (a container started with it).
+const DATABASE_WAIT: std::time::Duration = std::time::Duration::from_secs(30);
 
 /// A bound listener and the service's state, ready to run.
 pub struct Server {
     listener: tokio::net::TcpListener,
     state: Shared,
+    /// What the listener serves: the API, or a worker's health and metrics.
+    app: fn(Shared) -> axum::Router,
 }
 
 impl Server {
@@ -174,11 +221,24 @@ impl Server {
     pub async fn bind(config: Config) -> Result<Server, ServerError> {
         config.validate().map_err(ServerError::Config)?;
         let addr = config.listen;
-        let (store, requeue) = open_store(&config).await?;
-        let state = AppState::with_store(config, store, requeue)?;
+        let stores = open_store(&config).await?;
+        let state = AppState::with_stores(config, stores)?;
         let listener =
             tokio::net::TcpListener::bind(addr).await.map_err(|source| ServerError::Bind { addr, source })?;
-        Ok(Server { listener, state })
+        Ok(Server { listener, state, app })
+    }
+
+    /// Like [`bind`](Self::bind), for `hemirad worker`: a process that claims jobs from the shared
+    /// database (`config.database`, required) and solves them, and listens only for its health
+    /// and metrics.
+    pub async fn bind_worker(mut config: Config) -> Result<Server, ServerError> {
+        if config.database.is_none() {
+            return Err(ServerError::Config("a worker needs a database to claim jobs from".into()));
+        }
+        config.solve = true;
+        let mut server = Server::bind(config).await?;
+        server.app = worker::app;
+        Ok(server)
     }
 
     pub fn local_addr(&self) -> Result<SocketAddr, ServerError> {
@@ -199,7 +259,7 @@ impl Server {
         let shutdown = state.shutdown.clone();
         let budget = state.config.shutdown_timeout;
         let began: Arc<OnceLock<Instant>> = Arc::new(OnceLock::new());
-        tokio::spawn(manager.clone().sweep_until_shutdown());
+        manager.clone().start_background(state.config.solve);
         {
             let (manager, shutdown, began) = (manager.clone(), shutdown.clone(), began.clone());
             tokio::spawn(async move {
@@ -217,7 +277,7 @@ impl Server {
             let shutdown = shutdown.clone();
             async move { shutdown.cancelled().await }
         };
-        let serve = axum::serve(self.listener, app(state.clone())).with_graceful_shutdown(stop_accepting);
+        let serve = axum::serve(self.listener, (self.app)(state.clone())).with_graceful_shutdown(stop_accepting);
         let mut serve = std::pin::pin!(serve.into_future());
         let hard_stop = async {
             shutdown.cancelled().await;

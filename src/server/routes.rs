@@ -137,7 +137,7 @@ async fn record(st: &Shared, raw: &str) -> Result<Arc<JobRecord>, ApiError> {
 }
 
 /// Whether `If-None-Match` names `tag` (weak comparison, RFC 9110 §13.1.2).
-fn not_modified(headers: &HeaderMap, tag: &str) -> bool {
+pub(super) fn not_modified(headers: &HeaderMap, tag: &str) -> bool {
     let strip = |t: &str| t.trim().trim_start_matches("W/").to_owned();
     let want = strip(tag);
     headers
@@ -153,7 +153,7 @@ fn set(res: &mut Response, name: HeaderName, value: &str) {
     }
 }
 
-fn not_modified_response(tag: &str) -> Response {
+pub(super) fn not_modified_response(tag: &str) -> Response {
     let mut res = StatusCode::NOT_MODIFIED.into_response();
     set(&mut res, header::ETAG, tag);
     res
@@ -357,7 +357,7 @@ async fn delete_job(State(st): State<Shared>, Path(id): Path<String>) -> Result<
 }
 
 /// Why a job has no snapshot to show.
-fn no_snapshot(r: &JobRecord) -> ApiError {
+pub(super) fn no_snapshot(r: &JobRecord) -> ApiError {
     match r.state {
         JobState::Queued => ApiError::NotReady {
             detail: "the job is queued; its first image appears when it starts".into(),
@@ -441,7 +441,7 @@ async fn restore(st: &Shared, r: &JobRecord, live: &LiveJob) -> Result<(Arc<Snap
     Ok((snap, model))
 }
 
-fn output_response(format: Format, id: JobId, tag: &str, version: u64, bytes: Bytes) -> Response {
+pub(super) fn output_response(format: Format, id: JobId, tag: &str, version: u64, bytes: Bytes) -> Response {
     let mut res = ([(header::CONTENT_TYPE, format.mime())], bytes).into_response();
     set(&mut res, header::ETAG, tag);
     set(&mut res, header::CACHE_CONTROL, "no-cache");
@@ -482,6 +482,9 @@ async fn output(
         if not_modified(&headers, &tag) {
             return Ok(not_modified_response(&tag));
         }
+    } else if let (false, Some(queue)) = (r.state.is_terminal(), st.manager.shared_queue()) {
+        // Another process runs the job: its stored snapshot.
+        return super::remote::output(&st, queue, &r, variant, &headers).await;
     }
     let (snap, model) = view_inputs(&st, &r).await?;
     let tag = variant.etag(&r, snap.version);
@@ -504,18 +507,16 @@ fn view_query(raw: Option<&str>) -> Result<ImageQuery, ApiError> {
 
 async fn events(State(st): State<Shared>, Path(id): Path<String>) -> Result<Response, ApiError> {
     let id = job_id(&id)?;
-    // Subscribe first, then read the record: a change in between is then not missed.
-    let rx = st.manager.subscribe(id);
-    let r = st.store.get(id).await?.ok_or_else(|| ApiError::NoSuchJob(id.to_string()))?;
+    let (r, rx) = st.manager.follow(id).await?.ok_or_else(|| ApiError::NoSuchJob(id.to_string()))?;
     let stream = events::follow(r, rx, st.shutdown.clone(), st.metrics.sse_clients.clone());
     Ok(Sse::new(stream).keep_alive(KeepAlive::default()).into_response())
 }
 
-async fn healthz() -> Json<Health> {
+pub(super) async fn healthz() -> Json<Health> {
     Json(Health { status: "ok" })
 }
 
-async fn readyz(State(st): State<Shared>) -> Result<Json<Readiness>, ApiError> {
+pub(super) async fn readyz(State(st): State<Shared>) -> Result<Json<Readiness>, ApiError> {
     if st.manager.is_draining() {
         return Err(ApiError::Draining);
     }
@@ -532,7 +533,7 @@ async fn readyz(State(st): State<Shared>) -> Result<Json<Readiness>, ApiError> {
     }))
 }
 
-async fn metrics(State(st): State<Shared>) -> Result<Response, ApiError> {
+pub(super) async fn metrics(State(st): State<Shared>) -> Result<Response, ApiError> {
     let counts = st.store.count().await?;
     Ok(([(header::CONTENT_TYPE, super::metrics::CONTENT_TYPE)], st.metrics.render(counts)).into_response())
 }
@@ -541,12 +542,12 @@ async fn openapi() -> Response {
     ([(header::CONTENT_TYPE, "application/yaml")], OPENAPI_YAML).into_response()
 }
 
-async fn no_route(method: Method, uri: Uri) -> ApiError {
+pub(super) async fn no_route(method: Method, uri: Uri) -> ApiError {
     ApiError::NoRoute { method: method.to_string(), path: uri.path().to_owned() }
 }
 
 /// Counts requests by route pattern and status.
-async fn count_requests(State(st): State<Shared>, req: Request<Body>, next: Next) -> Response {
+pub(super) async fn count_requests(State(st): State<Shared>, req: Request<Body>, next: Next) -> Response {
     let method = req.method().to_string();
     let route = req.extensions().get::<MatchedPath>().map_or("unmatched", |m| m.as_str()).to_owned();
     let res = next.run(req).await;

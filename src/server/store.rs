@@ -41,6 +41,10 @@ pub enum InsertError {
     /// Every slot holds a queued or running job, or one not yet expired that cannot be evicted.
     #[error("the server holds {capacity} jobs, its limit, and none of them can be evicted")]
     Full { capacity: usize },
+    /// As many jobs wait for a worker as the queue holds (a store shared by several processes
+    /// bounds the queue itself).
+    #[error("{capacity} jobs wait for a worker, the queue's limit")]
+    QueueFull { capacity: usize },
     /// The idempotency key already names a job.
     #[error("the idempotency key is already used by job {existing}")]
     KeyTaken { existing: JobId, fingerprint: Fingerprint },
@@ -52,6 +56,10 @@ pub enum InsertError {
 pub enum UpdateError {
     #[error("the job was deleted")]
     Gone,
+    /// Another worker holds the job now (a shared store's lease ran out and the job was taken
+    /// over, or settled): the caller no longer changes it.
+    #[error("another worker holds the job now")]
+    Lost,
     /// The record changed since the caller read it; this is its current version.
     #[error("the job changed meanwhile (now at revision {})", .0.revision)]
     Conflict(Arc<JobRecord>),

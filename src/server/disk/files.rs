@@ -141,7 +141,7 @@ struct DiskSource<'a> {
     scene: &'a [u8],
 }
 
-pub(super) fn write_source(w: &mut dyn Write, s: &Source) -> io::Result<()> {
+pub(crate) fn write_source(w: &mut dyn Write, s: &Source) -> io::Result<()> {
     let kind = match s.kind {
         SourceKind::Glb => DiskSourceKind::Glb,
         SourceKind::Gltf => DiskSourceKind::Gltf,
@@ -152,7 +152,7 @@ pub(super) fn write_source(w: &mut dyn Write, s: &Source) -> io::Result<()> {
 }
 
 /// Reads `upload.bin`; the scene and parts are slices of `bytes`, not copies.
-pub(super) fn read_source(bytes: &Bytes) -> Result<Source, String> {
+pub(crate) fn read_source(bytes: &Bytes) -> Result<Source, String> {
     let d: DiskSource<'_> = read_sealed(bytes, UPLOAD_MAGIC)?;
     let kind = match d.kind {
         DiskSourceKind::Glb => SourceKind::Glb,
@@ -184,15 +184,15 @@ fn rgb([r, g, b]: [f64; 3]) -> Rgb {
     Rgb { r, g, b }
 }
 
-pub(super) fn nanos(d: Duration) -> u64 {
+pub(crate) fn nanos(d: Duration) -> u64 {
     u64::try_from(d.as_nanos()).unwrap_or(u64::MAX)
 }
 
-pub(super) fn stop_from_name(s: &str) -> Result<StopReason, String> {
+pub(crate) fn stop_from_name(s: &str) -> Result<StopReason, String> {
     StopReason::parse(s).ok_or_else(|| format!("unknown stop reason {s:?}"))
 }
 
-pub(super) fn write_snapshot(w: &mut dyn Write, s: &SnapshotValues) -> io::Result<()> {
+pub(crate) fn write_snapshot(w: &mut dyn Write, s: &SnapshotValues) -> io::Result<()> {
     let e = &s.energy;
     let d = DiskSnapshot {
         version: s.version,
@@ -210,7 +210,7 @@ pub(super) fn write_snapshot(w: &mut dyn Write, s: &SnapshotValues) -> io::Resul
     write_sealed(w, SNAPSHOT_MAGIC, &d)
 }
 
-pub(super) fn read_snapshot(bytes: &[u8]) -> Result<SnapshotValues, String> {
+pub(crate) fn read_snapshot(bytes: &[u8]) -> Result<SnapshotValues, String> {
     let d: DiskSnapshot = read_sealed(bytes, SNAPSHOT_MAGIC)?;
     let [emitted, shot, reflected, absorbed, escaped, unshot] = d.energy.map(|c| Power(rgb(c)));
     Ok(SnapshotValues {

@@ -57,7 +57,7 @@
 //! job's fsyncs never hold up another's writes. The record index is the shared
 //! [`RecordIndex`], whose lock is only held for a map operation.
 
-mod files;
+pub(crate) mod files;
 mod record;
 mod v1;
 
