@@ -112,6 +112,11 @@ fn embedded_files(dir: &Path, skip: &Path, out: &mut Vec<PathBuf>) {
                     out.push(norm.strip_prefix(root()).unwrap().to_path_buf());
                 }
             }
+            // sqlx's `migrate!` embeds a folder named relative to the crate root.
+            for piece in text.split("sqlx::migrate!(\"").skip(1) {
+                let rel = piece.split('"').next().unwrap().trim_start_matches("./");
+                out.push(PathBuf::from(rel));
+            }
         }
     }
 }

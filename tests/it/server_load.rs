@@ -1,12 +1,15 @@
 //! A bounded load test on loopback: clients submitting small jobs as fast as they are taken, while
 //! others poll job status and snapshots at 20 Hz each. The only refusals allowed are the
 //! documented ones (503 or 429 with `Retry-After`); the queue and the server's memory must stay
-//! bounded. A short run is part of the suite; the full one (200 jobs, 16 submitters) is not:
+//! bounded. It runs against one process, and against an API node with two workers sharing a
+//! PostgreSQL database. Short runs are part of the suite; the full ones (200 jobs, 16 submitters)
+//! are not:
 //!
 //! ```sh
 //! cargo test --release --test it server_load -- --ignored --nocapture
 //! ```
 
+use super::pg::Cluster;
 use super::server::{Service, SMALL};
 use super::server_process::ChildServer;
 use std::collections::BTreeMap;
@@ -65,7 +68,29 @@ struct Outcome {
 }
 
 fn run(plan: &Plan, server_args: &[&str]) -> Outcome {
-    let s = ChildServer::start(server_args);
+    run_against(plan, &ChildServer::start(server_args))
+}
+
+/// An API node on `--database` (solving nothing) and `workers` worker processes.
+fn shared(cluster: &Cluster, queue: usize, workers: usize) -> (ChildServer, Vec<ChildServer>) {
+    let url = cluster.database();
+    let queue = queue.to_string();
+    let api = ChildServer::start(&[
+        "--database",
+        &url,
+        "--no-solve",
+        "--workers",
+        "1",
+        "--queue",
+        &queue,
+        "--max-jobs",
+        "1000",
+    ]);
+    let w = (0..workers).map(|_| ChildServer::start_worker(&["--database", &url, "--workers", "1"])).collect();
+    (api, w)
+}
+
+fn run_against(plan: &Plan, s: &ChildServer) -> Outcome {
     let agent = || -> ureq::Agent {
         ureq::Agent::config_builder()
             .http_status_as_error(false)
@@ -186,11 +211,15 @@ fn run(plan: &Plan, server_args: &[&str]) -> Outcome {
                 .lines()
                 .find_map(|l| l.strip_prefix("hemirad_jobs_submitted_total ")?.trim().parse::<u64>().ok())
                 .unwrap_or(0);
-            let finished_all = text
+            // Jobs this process finished, or (where other processes solve) the finished jobs the store
+            // holds (none is evicted in these runs).
+            let finished_here = text
                 .lines()
                 .filter_map(|l| l.strip_prefix("hemirad_jobs_finished_total{"))
                 .filter_map(|l| l.rsplit_once(' ')?.1.trim().parse::<u64>().ok())
                 .sum::<u64>();
+            let stored: u64 = ["converged", "stopped", "cancelled", "failed"].iter().map(|s| jobs_in(&text, s)).sum();
+            let finished_all = finished_here.max(stored);
             if submitted as usize >= plan.jobs && finished_all >= submitted {
                 break;
             }
@@ -273,6 +302,26 @@ fn a_short_load_run_sees_only_documented_refusals() {
     let o = run(&plan, &["--workers", "1", "--queue", "4"]);
     check(&plan, 4, 1, &o);
     assert!(o.peak_rss_mib < 512.0, "{}", o.peak_rss_mib);
+}
+
+#[test]
+fn a_short_load_run_against_postgresql_sees_only_documented_refusals() {
+    let Some(cluster) = Cluster::start() else { return };
+    let plan = Plan { jobs: 10, submitters: 4, pollers: 2, poll_hz: 20.0, query: SMALL };
+    let (api, _workers) = shared(&cluster, 4, 2);
+    let o = run_against(&plan, &api);
+    check(&plan, 4, 2, &o);
+}
+
+/// The full run against PostgreSQL: an API node and two workers.
+#[test]
+#[ignore = "about a minute; run with --ignored (see the module docs)"]
+fn load_200_jobs_against_postgresql_an_api_node_and_two_workers() {
+    let Some(cluster) = Cluster::start() else { return };
+    let plan = Plan { jobs: 200, submitters: 16, pollers: 8, poll_hz: 20.0, query: SMALL };
+    let (api, _workers) = shared(&cluster, 16, 2);
+    let o = run_against(&plan, &api);
+    check(&plan, 16, 2, &o);
 }
 
 /// The full run behind the README's figures.

@@ -20,8 +20,12 @@ impl Service for ChildServer {
     }
 }
 
-/// The address in the startup line `hemirad serving; submit with POST http://ADDR/v1/jobs`.
+/// The address in the startup line `hemirad serving; submit with POST http://ADDR/v1/jobs`, or a
+/// worker's `hemirad worker ready; health at http://ADDR/healthz`.
 fn served_addr(line: &str) -> Option<SocketAddr> {
+    if let Some(rest) = line.split_once("health at http://") {
+        return rest.1.split_once("/healthz")?.0.parse().ok();
+    }
     let rest = line.split_once("POST http://")?.1;
     rest.split_once("/v1/jobs")?.0.parse().ok()
 }
@@ -36,8 +40,18 @@ impl ChildServer {
 
     /// Like [`start`](Self::start), but a server that exits instead gives its status and log.
     pub fn try_start(args: &[&str]) -> Result<ChildServer, (String, String)> {
+        ChildServer::try_start_as("serve", args)
+    }
+
+    /// `hemirad worker --listen 127.0.0.1:0 ARGS…`, started as [`start`](Self::start) starts a server.
+    pub fn start_worker(args: &[&str]) -> ChildServer {
+        ChildServer::try_start_as("worker", args)
+            .unwrap_or_else(|(status, log)| panic!("the worker did not start ({status}):\n{log}"))
+    }
+
+    fn try_start_as(command: &str, args: &[&str]) -> Result<ChildServer, (String, String)> {
         let mut cmd = Command::new(env!("CARGO_BIN_EXE_hemirad"));
-        cmd.arg("serve").args(["--listen", "127.0.0.1:0"]).args(args);
+        cmd.arg(command).args(["--listen", "127.0.0.1:0"]).args(args);
         for (k, _) in std::env::vars() {
             if k.starts_with("HEMIRAD_") {
                 cmd.env_remove(k);
