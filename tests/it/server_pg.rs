@@ -250,16 +250,68 @@ fn an_api_node_serves_what_a_worker_solves_and_its_cancels_reach_the_worker() {
         assert!(t.elapsed() < PATIENCE, "no snapshot of the running job reached the API node");
         std::thread::sleep(Duration::from_millis(20));
     };
-    let tag = png.header("etag").unwrap();
     assert_eq!(decode_png(&png.body).dimensions(), (32, 24));
     let small = get(&api.url(&format!("/v1/jobs/{long}/image.png?width=16")));
     assert_eq!(small.status, 200, "{}", String::from_utf8_lossy(&small.body));
     assert_eq!(decode_png(&small.body).dimensions(), (16, 12), "another view, rendered on the API node");
-    assert_eq!(get_with(&api.url(&format!("/v1/jobs/{long}/image.png")), "if-none-match", &tag).status, 304);
+    // The stored snapshot moves on while the job runs: a tag is current until the next one.
+    let mut tag = png.header("etag").unwrap();
+    loop {
+        let again = get_with(&api.url(&format!("/v1/jobs/{long}/image.png")), "if-none-match", &tag);
+        if again.status == 304 {
+            break;
+        }
+        assert_eq!(again.status, 200);
+        let newer = again.header("etag").unwrap();
+        assert_ne!(newer, tag, "a 200 to If-None-Match of the current tag");
+        tag = newer;
+        assert!(t.elapsed() < PATIENCE, "never a 304 for the running job's current tag");
+    }
+    let asked = Instant::now();
     let cancelled = post_empty(&api.url(&format!("/v1/jobs/{long}/cancel")));
     assert_eq!(cancelled.status, 202);
     let j = wait_state(&api, &long, "cancelled");
+    eprintln!("cancel on the API node to cancelled by the worker: {:.0} ms", asked.elapsed().as_secs_f64() * 1e3);
     assert_eq!(j["reason"], "cancelled by request");
+}
+
+/// A job of a few seconds.
+const MEDIUM: &str = "elements=6000&hemicube=64&threshold=0.001&width=32&height=24";
+
+/// Waits until a worker reports shots of job `id`; the lease holder's process id.
+fn mid_solve(cluster: &Cluster, url: &str, api: &ChildServer, id: &str) -> u32 {
+    let t = Instant::now();
+    loop {
+        if let Some(pid) = holder(cluster, url, id) {
+            if job(api, id)["progress"]["shots"].as_u64().unwrap_or(0) > 0 {
+                return pid;
+            }
+        }
+        assert!(t.elapsed() < PATIENCE, "the job never started");
+        std::thread::sleep(Duration::from_millis(5));
+    }
+}
+
+#[test]
+fn a_worker_whose_database_goes_away_keeps_its_solve_and_reports_when_it_is_back() {
+    let Some(cluster) = Cluster::start() else { return };
+    let url = cluster.database();
+    let api = api_node(&url);
+    // A lease longer than the outage: the job stays this worker's.
+    let w = worker(&url, "1m");
+    let id = submit_cornell(&api, MEDIUM);
+    assert_eq!(mid_solve(&cluster, &url, &api, &id), w.pid());
+    cluster.stop();
+    std::thread::sleep(Duration::from_secs(2));
+    cluster.start_again();
+    let j = wait_state(&api, &id, "converged");
+    assert_eq!(j["state"], "converged");
+    let db = Cluster::db_of(&url);
+    let claims = cluster.sql(db, &format!("SELECT claims || ' ' || lost_leases FROM hemirad_jobs WHERE id = '{id}'"));
+    assert_eq!(claims, "1 0", "the solve went on through the outage: claimed once, no lease lost");
+    assert_eq!(outputs(&api, &id), reference(MEDIUM));
+    let next = submit_cornell(&api, SMALL);
+    wait_state(&api, &next, "converged");
 }
 
 #[test]
@@ -268,18 +320,8 @@ fn a_worker_killed_mid_solve_costs_its_job_only_time() {
     let url = cluster.database();
     let api = api_node(&url);
     let mut workers: Vec<ChildServer> = (0..2).map(|_| worker(&url, "2s")).collect();
-    const MEDIUM: &str = "elements=6000&hemicube=64&threshold=0.001&width=32&height=24";
     let id = submit_cornell(&api, MEDIUM);
-    let t = Instant::now();
-    let pid = loop {
-        if let Some(pid) = holder(&cluster, &url, &id) {
-            if job(&api, &id)["progress"]["shots"].as_u64().unwrap_or(0) > 0 {
-                break pid;
-            }
-        }
-        assert!(t.elapsed() < PATIENCE, "the job never started");
-        std::thread::sleep(Duration::from_millis(5));
-    };
+    let pid = mid_solve(&cluster, &url, &api, &id);
     let k = workers.iter().position(|w| w.pid() == pid).expect("a worker holds the job");
     workers[k].kill();
     let killed = Instant::now();
@@ -346,12 +388,15 @@ fn chaos(plan: &Chaos) {
     let mut done = (0usize, 0usize, 0usize);
     for fault in order {
         let t = Instant::now();
+        // A job mid-solve on a live worker (a killed worker's jobs keep its name until their
+        // lease runs out).
         let running = loop {
-            let pick = cluster.sql(
-                &db,
-                "SELECT coalesce(min(locked_by), '') FROM hemirad_jobs WHERE state = 'running' AND shots > 0",
-            );
-            if let Some(pid) = pick.rsplit('-').nth(1).and_then(|p| p.parse::<u32>().ok()) {
+            let held = cluster.sql(&db, "SELECT locked_by FROM hemirad_jobs WHERE state = 'running' AND shots > 0");
+            let live = held
+                .lines()
+                .filter_map(|by| by.rsplit('-').nth(1)?.parse::<u32>().ok())
+                .find(|pid| workers.iter().any(|w| w.pid() == *pid));
+            if let Some(pid) = live {
                 break pid;
             }
             assert!(t.elapsed() < PATIENCE * 5, "no job was mid-solve for the next fault");
@@ -402,16 +447,28 @@ fn chaos(plan: &Chaos) {
     let ids: BTreeSet<&String> = accepted.iter().collect();
     let attempts =
         cluster.sql(&db, "SELECT coalesce(sum(attempt), 0) || ' ' || coalesce(sum(lost_leases), 0) FROM hemirad_jobs");
-    let bytes = cluster.sql(
+    // What a finished job holds: its rows as stored (TOAST-compressed), and the tables' size on
+    // disk after a vacuum gave back the dead versions that progress updates leave.
+    let live = cluster.sql(
+        &db,
+        "SELECT (SELECT coalesce(sum(pg_column_size(t.*)), 0) FROM hemirad_jobs t) \
+         + (SELECT coalesce(sum(pg_column_size(t.*)), 0) FROM hemirad_submissions t) \
+         + (SELECT coalesce(sum(pg_column_size(t.*)), 0) FROM hemirad_results t) \
+         + (SELECT coalesce(sum(pg_column_size(t.*)), 0) FROM hemirad_final_snapshots t) \
+         + (SELECT coalesce(sum(pg_column_size(t.*)), 0) FROM hemirad_snapshots t)",
+    );
+    cluster.sql(&db, "VACUUM FULL");
+    let disk = cluster.sql(
         &db,
         "SELECT pg_total_relation_size('hemirad_jobs') + pg_total_relation_size('hemirad_submissions') \
          + pg_total_relation_size('hemirad_results') + pg_total_relation_size('hemirad_final_snapshots') \
          + pg_total_relation_size('hemirad_snapshots')",
     );
-    let per_job = bytes.parse::<f64>().unwrap_or(0.0) / plan.jobs as f64;
+    let per_job = |total: &str| total.parse::<f64>().unwrap_or(0.0) / plan.jobs as f64;
+    let per_job = format!("{:.0} (on disk after VACUUM FULL: {:.0})", per_job(&live), per_job(&disk));
     eprintln!(
         "chaos: {} jobs accepted, {:?} final, {} final once, {} final twice, none lost; {} worker kills, {} API kills, \
-         {} database restarts; attempts beyond the first and lost leases: {attempts}; {:.1} s; {:.0} database bytes per job",
+         {} database restarts; attempts beyond the first and lost leases: {attempts}; {:.1} s; database bytes per job {}",
         accepted.len(),
         states,
         finals.len() - twice.len(),
