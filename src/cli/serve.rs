@@ -74,6 +74,10 @@ pub struct ServeArgs {
     /// With --database: least time between two snapshots of a running job stored for other nodes.
     #[arg(long, env = "HEMIRAD_SNAPSHOT_STORE_INTERVAL", default_value = "2s", value_parser = parse_duration)]
     snapshot_store_interval: Duration,
+    /// With --database: keep snapshots and results in this object store instead of the database
+    /// (file:///folder/every/node/mounts; s3://, gs://, az:// in builds with the cloud-blobs feature).
+    #[arg(long, env = "HEMIRAD_BLOB_STORE")]
+    blob_store: Option<String>,
     /// With --database: connections this process keeps to the database.
     #[arg(long, env = "HEMIRAD_DATABASE_CONNECTIONS", default_value_t = config::DEFAULT_DATABASE_CONNECTIONS)]
     database_connections: u32,
@@ -153,6 +157,7 @@ impl ServeArgs {
             max_attempts: self.max_attempts,
             snapshot_store_interval: self.snapshot_store_interval,
             database_connections: self.database_connections,
+            blob_store: self.blob_store.clone(),
             max_gltf_objects: self.max_gltf_objects,
             ..d
         };

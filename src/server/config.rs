@@ -130,6 +130,9 @@ pub struct Config {
     pub snapshot_store_interval: Duration,
     /// Connections to the shared database.
     pub database_connections: u32,
+    /// With `database`: an object store URL (`file:///shared/folder`, `s3://bucket/prefix`…) for
+    /// snapshots and results instead of the database's `bytea` columns.
+    pub blob_store: Option<String>,
     /// Faults injected by tests.
     pub faults: Faults,
 }
@@ -205,6 +208,7 @@ impl Default for Config {
             max_attempts: DEFAULT_MAX_ATTEMPTS,
             snapshot_store_interval: Duration::from_secs(DEFAULT_SNAPSHOT_STORE_SECS),
             database_connections: DEFAULT_DATABASE_CONNECTIONS,
+            blob_store: None,
             faults: Faults::default(),
         }
     }
@@ -247,6 +251,9 @@ impl Config {
         }
         if self.lease < Duration::from_millis(400) {
             return Err("the lease must be at least 400ms (it is renewed every quarter of it)".into());
+        }
+        if self.blob_store.is_some() && self.database.is_none() {
+            return Err("a blob store is used with a database (--database) only".into());
         }
         if self.max_attempts == 0 {
             return Err("max_attempts must be at least 1".into());

@@ -170,6 +170,7 @@ pub async fn open_store(config: &Config) -> Result<Stores, ServerError> {
             node: pg::node_name(),
             connections: config.database_connections,
             connect_wait: DATABASE_WAIT,
+            blob_store: config.blob_store.clone(),
         };
         let t = Instant::now();
         let store = Arc::new(pg::PgStore::connect(url, opts).await.map_err(|e| ServerError::Database(e.0))?);

@@ -26,7 +26,7 @@ fn runtime() -> tokio::runtime::Runtime {
 }
 
 fn opts(node: &str, queue: usize) -> PgOptions {
-    PgOptions { max_jobs: 16, queue, node: node.to_owned(), connections: 4, connect_wait: PATIENCE }
+    PgOptions { max_jobs: 16, queue, node: node.to_owned(), connections: 4, connect_wait: PATIENCE, blob_store: None }
 }
 
 fn record(key: Option<&str>) -> JobRecord {
@@ -158,7 +158,7 @@ fn the_schema_upgrades_an_empty_database_and_one_of_the_previous_version() {
         let mut first = sqlx::migrate::Migrator::DEFAULT;
         first.migrations = MIGRATOR.iter().filter(|m| m.version < latest).cloned().collect::<Vec<_>>().into();
         first.run(&pool).await.unwrap();
-        let old = PgStore::over(pool, opts("old", 4));
+        let old = PgStore::over(pool, opts("old", 4)).unwrap();
         let job = old.insert(record(Some("kept")), source()).await.unwrap().record;
         drop(old);
         let store = PgStore::connect(&previous, opts("new", 4)).await.unwrap();
@@ -273,6 +273,60 @@ fn an_api_node_serves_what_a_worker_solves_and_its_cancels_reach_the_worker() {
     let j = wait_state(&api, &long, "cancelled");
     eprintln!("cancel on the API node to cancelled by the worker: {:.0} ms", asked.elapsed().as_secs_f64() * 1e3);
     assert_eq!(j["reason"], "cancelled by request");
+}
+
+#[test]
+fn with_a_blob_store_snapshots_and_results_are_objects_in_a_shared_folder() {
+    let Some(cluster) = Cluster::start() else { return };
+    let url = cluster.database();
+    let folder = tempfile::tempdir().unwrap();
+    let blobs = format!("file://{}", folder.path().display());
+    let api = ChildServer::start(&["--database", &url, "--no-solve", "--blob-store", &blobs]);
+    let _w = ChildServer::start_worker(&[
+        "--database",
+        &url,
+        "--blob-store",
+        &blobs,
+        "--workers",
+        "1",
+        "--snapshot-interval",
+        "20ms",
+        "--snapshot-store-interval",
+        "50ms",
+    ]);
+    let objects =
+        |id: &str| -> usize { std::fs::read_dir(folder.path().join("jobs").join(id)).map_or(0, |d| d.count()) };
+    let id = submit_cornell(&api, SMALL);
+    wait_state(&api, &id, "converged");
+    assert_eq!(outputs(&api, &id), reference(SMALL), "the bytes a single process makes");
+    let db = Cluster::db_of(&url);
+    let rows = cluster.sql(
+        db,
+        &format!(
+            "SELECT (SELECT count(*) FROM hemirad_results WHERE job_id = '{id}' AND bytes IS NULL) || ' ' || \
+             (SELECT count(*) FROM hemirad_final_snapshots WHERE job_id = '{id}' AND snapshot IS NULL)"
+        ),
+    );
+    let results: usize = rows.split(' ').next().unwrap().parse().unwrap();
+    assert!(results > 0 && rows.ends_with(" 1"), "the rows name objects: {rows}");
+    assert!(objects(&id) > results, "the results and the last snapshot are files of the folder");
+
+    // A running job's views on the API node come from the worker's objects.
+    let long = submit_cornell(&api, LONG);
+    let t = Instant::now();
+    while get(&api.url(&format!("/v1/jobs/{long}/image.png?width=16"))).status != 200 {
+        assert!(t.elapsed() < PATIENCE, "no view of the running job");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let inline = cluster
+        .sql(db, &format!("SELECT count(*) FROM hemirad_snapshots WHERE job_id = '{long}' AND image IS NOT NULL"));
+    assert_eq!(inline, "0");
+    assert_eq!(post_empty(&api.url(&format!("/v1/jobs/{long}/cancel"))).status, 202);
+    wait_state(&api, &long, "cancelled");
+
+    // A job's objects go with it.
+    assert_eq!(delete(&api.url(&format!("/v1/jobs/{id}"))).status, 204);
+    assert_eq!(objects(&id), 0, "the deleted job's objects are gone");
 }
 
 /// A job of a few seconds.

@@ -20,6 +20,9 @@
 //! service does not need. PostgreSQL stores large values out of line (TOAST), so rows stay small
 //! for the queue's scans.
 //!
+//! With `--blob-store URL`, snapshots and results are objects of an object store instead, their
+//! rows naming them ([`blobs`]); submissions stay in the database either way.
+//!
 //! # Concurrency
 //!
 //! Workers claim with `SELECT … FOR UPDATE SKIP LOCKED` in submission order, so two workers never
@@ -31,6 +34,7 @@
 //! others skip their turn. Triggers send `NOTIFY` on every change (see `0001_jobs.sql`); one
 //! `LISTEN` connection per process turns them into [`QueueEvent`]s.
 
+mod blobs;
 mod rows;
 
 use super::disk::files::{read_snapshot, read_source, write_snapshot, write_source};
@@ -41,7 +45,8 @@ use crate::output::Format;
 use crate::solver::Progress;
 use async_trait::async_trait;
 use axum::body::Bytes;
-use rows::{big, bind_change, bind_insert, record, unix_ns, uuid, CHANGE, COLUMNS};
+use blobs::Blobs;
+use rows::{big, bind_change, bind_insert, record, unix_ns, unsigned, uuid, CHANGE, COLUMNS};
 use sqlx::migrate::Migrator;
 use sqlx::postgres::{PgConnectOptions, PgListener, PgPool, PgPoolOptions, PgRow};
 use sqlx::{Postgres, Row, Transaction};
@@ -87,6 +92,8 @@ pub struct PgOptions {
     pub connections: u32,
     /// How long startup waits for the database to answer.
     pub connect_wait: Duration,
+    /// An object store URL for snapshots and results (`--blob-store`); `None`: `bytea` columns.
+    pub blob_store: Option<String>,
 }
 
 /// Jobs in PostgreSQL.
@@ -94,6 +101,7 @@ pub struct PgStore {
     pool: PgPool,
     opts: PgOptions,
     events: broadcast::Sender<QueueEvent>,
+    blobs: Blobs,
     /// Stops the listening task when the store goes.
     stop: CancellationToken,
 }
@@ -115,6 +123,8 @@ impl PgStore {
     /// socket folder, `postgresql:///db?host=/run/postgresql&user=postgres`), waiting up to
     /// `connect_wait` for it to answer, applies the missing migrations and starts listening.
     pub async fn connect(url: &str, opts: PgOptions) -> Result<PgStore, StoreError> {
+        // A bad blob store URL is refused before anything waits on the database.
+        Blobs::open(opts.blob_store.as_deref())?;
         let connect = PgConnectOptions::from_str(url)
             .map_err(|e| StoreError(format!("the database URL is not valid: {e}")))?
             .application_name("hemirad");
@@ -133,15 +143,16 @@ impl PgStore {
                 Err(e) => return Err(StoreError(format!("cannot prepare the database: {e}"))),
             }
         }
-        Ok(PgStore::over(pool, opts))
+        PgStore::over(pool, opts)
     }
 
     /// The store over a pool whose database is migrated already (tests: see [`MIGRATOR`]).
-    pub fn over(pool: PgPool, opts: PgOptions) -> PgStore {
+    pub fn over(pool: PgPool, opts: PgOptions) -> Result<PgStore, StoreError> {
+        let blobs = Blobs::open(opts.blob_store.as_deref())?;
         let (events, _) = broadcast::channel(EVENT_BACKLOG);
         let stop = CancellationToken::new();
         tokio::spawn(listen(pool.clone(), events.clone(), stop.clone()));
-        PgStore { pool, opts, events, stop }
+        Ok(PgStore { pool, opts, events, blobs, stop })
     }
 
     pub fn pool(&self) -> &PgPool {
@@ -198,6 +209,30 @@ impl PgStore {
         PgStore::write(&mut tx, &r, lease).await?;
         tx.commit().await.map_err(db)?;
         Ok(Arc::new(r))
+    }
+}
+
+impl PgStore {
+    /// One value (`column`: `snapshot` or `image`) of a running job's stored snapshot of its
+    /// current attempt, with the snapshot's version.
+    async fn running_blob(&self, id: JobId, column: &str) -> Result<Option<(u64, Bytes)>, StoreError> {
+        let sql = format!(
+            "SELECT s.version, s.{column} AS bytes, s.{column}_object AS object FROM hemirad_snapshots s \
+             JOIN hemirad_jobs j ON j.id = s.job_id AND j.attempt = s.attempt WHERE s.job_id = $1"
+        );
+        let mut tries = 0;
+        loop {
+            let row = sqlx::query(&sql).bind(uuid(id)).fetch_optional(&self.pool).await.map_err(db)?;
+            let Some(row) = row else { return Ok(None) };
+            let v: i64 = row.try_get("version").map_err(db)?;
+            let (bytes, object) = (row.try_get("bytes").map_err(db)?, row.try_get("object").map_err(db)?);
+            match self.blobs.get(bytes, object).await {
+                Ok(b) => return Ok(Some((unsigned(v), b))),
+                // The worker replaced the snapshot between the read and the fetch: read again.
+                Err(_) if tries == 0 => tries += 1,
+                Err(e) => return Err(e),
+            }
+        }
     }
 }
 
@@ -316,6 +351,9 @@ impl Persistence for PgStore {
             .await
             .map_err(db)?;
         tx.commit().await.map_err(db)?;
+        for id in &evicted {
+            self.blobs.delete_job(*id).await;
+        }
         Ok(Inserted { record: Arc::new(job), evicted })
     }
 
@@ -424,6 +462,13 @@ impl Persistence for PgStore {
     async fn put_results(&self, id: JobId, results: &Results) -> Result<(), StoreError> {
         let mut snap = Vec::new();
         write_snapshot(&mut snap, &results.snapshot.values).map_err(db)?;
+        // Objects first: a row never names one that is not there (one left by a worker that
+        // turns out not to hold the job goes with the job's other objects).
+        let snap = self.blobs.put(id, "final.bin", snap).await?;
+        let mut files = Vec::with_capacity(results.files.len());
+        for (format, bytes) in &results.files {
+            files.push((format, self.blobs.put(id, format.file_name(), bytes.to_vec()).await?));
+        }
         let mut tx = self.begin().await?;
         let Some(row) = PgStore::locked(&mut tx, id, ", locked_by").await? else { return Ok(()) };
         let holder: Option<String> = row.try_get("locked_by").map_err(db)?;
@@ -432,23 +477,26 @@ impl Persistence for PgStore {
             return Ok(());
         }
         sqlx::query(
-            "INSERT INTO hemirad_final_snapshots (job_id, version, snapshot) VALUES ($1, $2, $3) \
-             ON CONFLICT (job_id) DO UPDATE SET version = EXCLUDED.version, snapshot = EXCLUDED.snapshot",
+            "INSERT INTO hemirad_final_snapshots (job_id, version, snapshot, object) VALUES ($1, $2, $3, $4) \
+             ON CONFLICT (job_id) DO UPDATE SET version = EXCLUDED.version, snapshot = EXCLUDED.snapshot, \
+             object = EXCLUDED.object",
         )
         .bind(uuid(id))
         .bind(big(results.snapshot.version))
-        .bind(snap)
+        .bind(snap.inline)
+        .bind(snap.object)
         .execute(&mut *tx)
         .await
         .map_err(db)?;
-        for (format, bytes) in &results.files {
+        for (format, stored) in files {
             sqlx::query(
-                "INSERT INTO hemirad_results (job_id, format, bytes) VALUES ($1, $2, $3) \
-                 ON CONFLICT (job_id, format) DO UPDATE SET bytes = EXCLUDED.bytes",
+                "INSERT INTO hemirad_results (job_id, format, bytes, object) VALUES ($1, $2, $3, $4) \
+                 ON CONFLICT (job_id, format) DO UPDATE SET bytes = EXCLUDED.bytes, object = EXCLUDED.object",
             )
             .bind(uuid(id))
             .bind(format.file_name())
-            .bind(bytes.as_ref())
+            .bind(stored.inline)
+            .bind(stored.object)
             .execute(&mut *tx)
             .await
             .map_err(db)?;
@@ -463,23 +511,26 @@ impl Persistence for PgStore {
     }
 
     async fn result(&self, id: JobId, format: Format) -> Result<Option<Bytes>, StoreError> {
-        let row = sqlx::query("SELECT bytes FROM hemirad_results WHERE job_id = $1 AND format = $2")
+        let row = sqlx::query("SELECT bytes, object FROM hemirad_results WHERE job_id = $1 AND format = $2")
             .bind(uuid(id))
             .bind(format.file_name())
             .fetch_optional(&self.pool)
             .await
             .map_err(db)?;
-        row.map(|r| r.try_get::<Vec<u8>, _>("bytes").map(Bytes::from).map_err(db)).transpose()
+        let Some(row) = row else { return Ok(None) };
+        let (bytes, object) = (row.try_get("bytes").map_err(db)?, row.try_get("object").map_err(db)?);
+        self.blobs.get(bytes, object).await.map(Some)
     }
 
     async fn final_snapshot(&self, id: JobId) -> Result<Option<SnapshotValues>, StoreError> {
-        let row = sqlx::query("SELECT snapshot FROM hemirad_final_snapshots WHERE job_id = $1")
+        let row = sqlx::query("SELECT snapshot, object FROM hemirad_final_snapshots WHERE job_id = $1")
             .bind(uuid(id))
             .fetch_optional(&self.pool)
             .await
             .map_err(db)?;
         let Some(row) = row else { return Ok(None) };
-        let bytes: Vec<u8> = row.try_get("snapshot").map_err(db)?;
+        let (bytes, object) = (row.try_get("snapshot").map_err(db)?, row.try_get("object").map_err(db)?);
+        let bytes = self.blobs.get(bytes, object).await?;
         read_snapshot(&bytes).map(Some).map_err(|e| StoreError(format!("job {id}: the stored final snapshot: {e}")))
     }
 
@@ -500,6 +551,9 @@ impl Persistence for PgStore {
             .fetch_optional(&self.pool)
             .await
             .map_err(db)?;
+        if row.is_some() {
+            self.blobs.delete_job(id).await;
+        }
         row.map(|r| record(&r).map(Arc::new)).transpose()
     }
 
@@ -521,7 +575,12 @@ impl Persistence for PgStore {
         .await
         .map_err(db)?;
         tx.commit().await.map_err(db)?;
-        rows.iter().map(|r| r.try_get("id").map(JobId::from_uuid).map_err(db)).collect()
+        let ids: Vec<JobId> =
+            rows.iter().map(|r| r.try_get("id").map(JobId::from_uuid).map_err(db)).collect::<Result<_, _>>()?;
+        for id in &ids {
+            self.blobs.delete_job(*id).await;
+        }
+        Ok(ids)
     }
 
     async fn health(&self) -> Result<(), StoreError> {
@@ -614,20 +673,48 @@ impl JobQueue for PgStore {
     async fn put_snapshot(&self, id: JobId, values: &SnapshotValues, image: Bytes) -> Result<(), StoreError> {
         let mut snap = Vec::new();
         write_snapshot(&mut snap, values).map_err(db)?;
-        sqlx::query(
-            "INSERT INTO hemirad_snapshots (job_id, attempt, version, snapshot, image) \
-             SELECT id, attempt, $3, $4, $5 FROM hemirad_jobs WHERE id = $1 AND locked_by = $2 AND state = 'running' \
+        let snap = self.blobs.put(id, "snapshot.bin", snap).await?;
+        let image = self.blobs.put(id, "snapshot.png", image.to_vec()).await?;
+        let (snap_object, image_object) = (snap.object.clone(), image.object.clone());
+        // The statement's sub-queries all see the table as it was: `old` is the row it replaces.
+        let replaced = sqlx::query(
+            "WITH old AS (SELECT snapshot_object, image_object FROM hemirad_snapshots WHERE job_id = $1), \
+             put AS (INSERT INTO hemirad_snapshots (job_id, attempt, version, snapshot, image, snapshot_object, \
+             image_object) SELECT id, attempt, $3, $4, $5, $6, $7 FROM hemirad_jobs \
+             WHERE id = $1 AND locked_by = $2 AND state = 'running' \
              ON CONFLICT (job_id) DO UPDATE SET attempt = EXCLUDED.attempt, version = EXCLUDED.version, \
-             snapshot = EXCLUDED.snapshot, image = EXCLUDED.image",
+             snapshot = EXCLUDED.snapshot, image = EXCLUDED.image, snapshot_object = EXCLUDED.snapshot_object, \
+             image_object = EXCLUDED.image_object RETURNING job_id) \
+             SELECT (SELECT count(*) FROM put) AS put, (SELECT snapshot_object FROM old) AS snapshot_object, \
+             (SELECT image_object FROM old) AS image_object",
         )
         .bind(uuid(id))
         .bind(&self.opts.node)
         .bind(big(values.version))
-        .bind(snap)
-        .bind(image.as_ref())
-        .execute(&self.pool)
-        .await
-        .map_err(db)?;
+        .bind(snap.inline)
+        .bind(image.inline)
+        .bind(snap_object.clone())
+        .bind(image_object.clone())
+        .fetch_one(&self.pool)
+        .await;
+        let replaced = match replaced {
+            Ok(row) => row,
+            Err(e) => {
+                self.blobs.forget(snap_object).await;
+                self.blobs.forget(image_object).await;
+                return Err(db(e));
+            }
+        };
+        let put: i64 = replaced.try_get("put").map_err(db)?;
+        if put == 0 {
+            // Not this node's job any more: nothing names the new objects.
+            self.blobs.forget(snap_object).await;
+            self.blobs.forget(image_object).await;
+            return Ok(());
+        }
+        // A reader that read the old row just before reads the row again (`running_blob`).
+        self.blobs.forget(replaced.try_get("snapshot_object").map_err(db)?).await;
+        self.blobs.forget(replaced.try_get("image_object").map_err(db)?).await;
         Ok(())
     }
 
@@ -640,35 +727,15 @@ impl JobQueue for PgStore {
         .fetch_optional(&self.pool)
         .await
         .map_err(db)?;
-        Ok(v.map(|v| v.max(0) as u64))
+        Ok(v.map(unsigned))
     }
 
     async fn snapshot_image(&self, id: JobId) -> Result<Option<(u64, Bytes)>, StoreError> {
-        let row = sqlx::query(
-            "SELECT s.version, s.image FROM hemirad_snapshots s JOIN hemirad_jobs j ON j.id = s.job_id \
-             AND j.attempt = s.attempt WHERE s.job_id = $1",
-        )
-        .bind(uuid(id))
-        .fetch_optional(&self.pool)
-        .await
-        .map_err(db)?;
-        let Some(row) = row else { return Ok(None) };
-        let v: i64 = row.try_get("version").map_err(db)?;
-        let image: Vec<u8> = row.try_get("image").map_err(db)?;
-        Ok(Some((v.max(0) as u64, Bytes::from(image))))
+        self.running_blob(id, "image").await
     }
 
     async fn snapshot_values(&self, id: JobId) -> Result<Option<SnapshotValues>, StoreError> {
-        let row = sqlx::query(
-            "SELECT s.snapshot FROM hemirad_snapshots s JOIN hemirad_jobs j ON j.id = s.job_id \
-             AND j.attempt = s.attempt WHERE s.job_id = $1",
-        )
-        .bind(uuid(id))
-        .fetch_optional(&self.pool)
-        .await
-        .map_err(db)?;
-        let Some(row) = row else { return Ok(None) };
-        let bytes: Vec<u8> = row.try_get("snapshot").map_err(db)?;
+        let Some((_, bytes)) = self.running_blob(id, "snapshot").await? else { return Ok(None) };
         read_snapshot(&bytes).map(Some).map_err(|e| StoreError(format!("job {id}: the stored snapshot: {e}")))
     }
 
