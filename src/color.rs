@@ -261,6 +261,11 @@ impl Irradiance {
     pub fn reflected(self, reflectance: Rgb) -> Radiosity {
         Radiosity(reflectance * self.0)
     }
+
+    /// `Φ = H A`: the power arriving on `area` m².
+    pub fn over_area(self, area: f64) -> Power {
+        Power(self.0 * area)
+    }
 }
 
 impl Power {

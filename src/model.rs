@@ -9,15 +9,15 @@ use crate::cancel::{Interrupt, Interrupted};
 use crate::color::Radiosity;
 use crate::mesh::{Mesh, MeshSettings};
 use crate::render::shading::Shading;
-use crate::scene::{PointLight, Scene};
+use crate::scene::{Lights, Scene};
 use std::sync::OnceLock;
 
 /// A meshed scene with its acceleration structures and lights.
 pub struct Model {
     pub mesh: Mesh,
     pub accel: Accel,
-    /// Point and spot lights: they shoot, but have no elements.
-    pub lights: Vec<PointLight>,
+    /// Point, spot and directional lights and the sky: they shoot, but have no elements.
+    pub lights: Lights,
     /// Display topology, found at the first render.
     shading: OnceLock<Shading>,
 }
@@ -42,7 +42,7 @@ impl Model {
     }
 
     /// A model of an existing mesh (the acceleration stage is built here).
-    pub fn new(mesh: Mesh, lights: Vec<PointLight>, interrupted: Interrupt<'_>) -> Result<Model, Interrupted> {
+    pub fn new(mesh: Mesh, lights: Lights, interrupted: Interrupt<'_>) -> Result<Model, Interrupted> {
         let accel = Accel::build(&mesh, interrupted)?;
         Ok(Model { mesh, accel, lights, shading: OnceLock::new() })
     }

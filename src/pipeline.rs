@@ -1,7 +1,7 @@
 //! One render job from settings to images: the part the CLI and the server share.
 //!
-//! [`prepare`] checks the [`Settings`] against [`Caps`], picks the view and builds the model (mesh
-//! and acceleration stage); [`solve`] runs it — for adaptive meshing the refinement rounds first,
+//! [`prepare`] checks the [`Settings`] against [`Caps`], picks the view, decides the sky, adds the
+//! ground and builds the model (mesh and acceleration stage); [`solve`] runs it — for adaptive meshing the refinement rounds first,
 //! under the same cancellation, time limit and observer as the solve proper — and
 //! [`Prepared::render`] makes a picture of any state. Every stage polls the job's cancellation,
 //! so a cancel takes effect within a fraction of a second whichever stage is running.
@@ -13,7 +13,7 @@ use crate::mesh::MeshSettings;
 use crate::model::Model;
 use crate::render::{self, LinearImage, RenderSettings};
 use crate::scene::{Camera, Scene, SceneError};
-use crate::settings::{Caps, Settings, SettingsError};
+use crate::settings::{Caps, Settings, SettingsError, SkyChoice, DEFAULT_SKY};
 use crate::solver::{Observer, Solution, Solver, StopReason};
 use std::sync::Arc;
 use std::time::Instant;
@@ -59,10 +59,16 @@ pub struct Prepared {
     pub timings: Timings,
 }
 
-/// Meshes `scene` and picks the view. `import_seconds` is carried into the timings; `cancel` is
-/// polled while meshing.
+/// Picks the view, lights the scene with the sky the settings choose and stands it on the ground
+/// they ask for, and meshes it. `import_seconds` is carried into the timings; `cancel` is polled
+/// while meshing.
+///
+/// Under `sky = auto` a scene that brings no light — no emissive surface, no `KHR_lights_punctual`
+/// light — is lit by [`DEFAULT_SKY`], with a warning that says so; a scene with any light of its
+/// own never is. The view is chosen before the ground is added, so a camera made to frame the
+/// scene frames the scene, not its ground.
 pub fn prepare(
-    scene: Scene,
+    mut scene: Scene,
     settings: &Settings,
     caps: &Caps,
     import_seconds: f64,
@@ -80,8 +86,11 @@ pub fn prepare(
         });
     }
     let t = Instant::now();
+    if let Some(reflectance) = settings.ground {
+        crate::scene::ground::add_ground(&mut scene, reflectance);
+    }
     let interrupted = || cancel.is_cancelled();
-    let model = Model::build(&scene, &mesh_settings(settings), &interrupted)
+    let mut model = Model::build(&scene, &mesh_settings(settings), &interrupted)
         .map_err(|Interrupted| PipelineError::Cancelled("meshing"))?;
     let mesh_seconds = t.elapsed().as_secs_f64();
     if model.mesh.elements.is_empty() {
@@ -94,8 +103,22 @@ pub fn prepare(
     }
     let mut warnings = scene.warnings.clone();
     warnings.extend(model.mesh.warnings.iter().cloned());
-    if !model.mesh.elements.iter().any(|e| e.emission.max_channel() > 0.0) && model.lights.is_empty() {
-        warnings.push("no surface emits light (emissiveFactor is zero everywhere): the image is black".into());
+    // Emission as meshed: an emissive factor under a black emissive texture emits nothing.
+    let own_light = !model.lights.is_empty() || model.mesh.elements.iter().any(|e| e.emission.max_channel() > 0.0);
+    match settings.sky {
+        SkyChoice::Given(sky) => model.lights.sky = Some(sky),
+        SkyChoice::Auto if !own_light => {
+            model.lights.sky = Some(DEFAULT_SKY);
+            warnings.push(format!(
+                "the scene brings no light (no emissive surface, no KHR_lights_punctual light): it is lit by a \
+                 uniform sky of radiance {DEFAULT_SKY} W/(m² sr); set sky (--sky) to none to turn it off, or to \
+                 another sky"
+            ));
+        }
+        SkyChoice::None if !own_light => {
+            warnings.push("no surface emits light (emissiveFactor is zero everywhere) and there is no light or sky: the image is black".into());
+        }
+        SkyChoice::Auto | SkyChoice::None => {}
     }
     Ok(Prepared {
         camera,
@@ -103,7 +126,7 @@ pub fn prepare(
         height,
         settings: settings.clone(),
         triangles: scene.stats.triangles,
-        emitters: scene.emitter_count(),
+        emitters: scene.emitter_count() + usize::from(model.lights.sky.is_some()),
         cameras: scene.cameras.len(),
         warnings,
         timings: Timings { import: import_seconds, mesh: mesh_seconds, ..Timings::default() },

@@ -9,7 +9,7 @@
 
 use crate::formfactor::FormFactors;
 use crate::output::{Display, Exposure, ToneMap};
-use crate::scene::Camera;
+use crate::scene::{Camera, Sky};
 use crate::solver::SolverSettings;
 use serde::{Deserialize, Serialize};
 use std::time::Duration;
@@ -91,6 +91,81 @@ pub struct Settings {
     /// the resolution (0: never).
     #[arg(long, default_value_t = crate::solver::DEFAULT_STRONG_SHOT)]
     pub strong_shot: f64,
+    /// Sky radiance in W·m⁻²·sr⁻¹: `L` or `R,G,B` (uniform over the whole sphere), `overcast:L`
+    /// (CIE overcast sky of zenith radiance L), `none`, or `auto` (a uniform sky of radiance 1
+    /// for a scene that brings no light of its own, else none).
+    #[arg(long, default_value_t = SkyChoice::Auto)]
+    pub sky: SkyChoice,
+    /// Add a diffuse ground of this reflectance under the scene (`--ground` alone: 0.5).
+    #[arg(long, num_args = 0..=1, default_missing_value = "0.5")]
+    pub ground: Option<f64>,
+}
+
+/// Which sky lights a job (the `sky` setting), written `auto`, `none` or as a [`Sky`].
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub enum SkyChoice {
+    /// [`DEFAULT_SKY`] for a scene with no emissive surface and no light, else none.
+    #[default]
+    Auto,
+    None,
+    Given(Sky),
+}
+
+/// The sky a scene that brings no light is lit by under [`SkyChoice::Auto`]: uniform, radiance 1.
+pub const DEFAULT_SKY: Sky = Sky::Uniform(crate::color::Radiance(crate::color::Rgb::ONE));
+
+impl std::str::FromStr for SkyChoice {
+    type Err = String;
+    fn from_str(s: &str) -> Result<SkyChoice, String> {
+        match s.trim().to_ascii_lowercase().as_str() {
+            "auto" => Ok(SkyChoice::Auto),
+            "none" => Ok(SkyChoice::None),
+            _ => s.parse::<Sky>().map(SkyChoice::Given).map_err(|e| format!("{e}, `auto` or `none`")),
+        }
+    }
+}
+
+impl std::fmt::Display for SkyChoice {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            SkyChoice::Auto => f.write_str("auto"),
+            SkyChoice::None => f.write_str("none"),
+            SkyChoice::Given(sky) => sky.fmt(f),
+        }
+    }
+}
+
+/// Written as its text (`"auto"`, `"overcast:2"`).
+impl Serialize for SkyChoice {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        s.collect_str(self)
+    }
+}
+
+/// Reads the text, or a bare number for a uniform grey sky (JSON `"sky": 2`).
+impl<'de> Deserialize<'de> for SkyChoice {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        struct V;
+        impl serde::de::Visitor<'_> for V {
+            type Value = SkyChoice;
+            fn expecting(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+                f.write_str("`auto`, `none`, a radiance `L` or `R,G,B`, or `overcast:L`")
+            }
+            fn visit_str<E: serde::de::Error>(self, s: &str) -> Result<SkyChoice, E> {
+                s.parse().map_err(E::custom)
+            }
+            fn visit_f64<E: serde::de::Error>(self, v: f64) -> Result<SkyChoice, E> {
+                v.to_string().parse().map_err(E::custom)
+            }
+            fn visit_i64<E: serde::de::Error>(self, v: i64) -> Result<SkyChoice, E> {
+                self.visit_f64(v as f64)
+            }
+            fn visit_u64<E: serde::de::Error>(self, v: u64) -> Result<SkyChoice, E> {
+                self.visit_f64(v as f64)
+            }
+        }
+        d.deserialize_any(V)
+    }
 }
 
 /// The settings with nothing given: the flags' defaults, which are the one place defaults are
@@ -168,11 +243,12 @@ impl Settings {
             b("overshoot", 1.0, MAX_OVERSHOOT),
             b("weak_shot", 0.0, 1.0),
             b("strong_shot", 0.0, 1.0),
+            b("ground", 0.0, crate::scene::MAX_REFLECTANCE),
         ]
     }
 
     /// The numeric settings' values by name (`None` for an unset optional one).
-    fn numbers(&self) -> [(&'static str, Option<f64>); 14] {
+    fn numbers(&self) -> [(&'static str, Option<f64>); 15] {
         [
             ("width", self.width.map(|v| v as f64)),
             ("height", self.height.map(|v| v as f64)),
@@ -188,6 +264,7 @@ impl Settings {
             ("overshoot", self.overshoot),
             ("weak_shot", Some(self.weak_shot)),
             ("strong_shot", Some(self.strong_shot)),
+            ("ground", self.ground),
         ]
     }
 
@@ -208,6 +285,9 @@ impl Settings {
                 "hemicube",
                 format!("{} must be even (side faces are half a face high)", self.hemicube_resolution()),
             ));
+        }
+        if let SkyChoice::Given(sky) = self.sky {
+            sky.check().map_err(|e| bad("sky", e))?;
         }
         if let Exposure::Ev(ev) = self.exposure {
             if !(ev.is_finite() && ev.abs() <= MAX_EXPOSURE_STOPS) {
@@ -326,6 +406,8 @@ mod tests {
             form_factors: FormFactors::Raycast,
             weak_shot: 0.002,
             strong_shot: 0.01,
+            sky: SkyChoice::Given(Sky::Overcast(crate::color::Radiance(crate::color::Rgb::new(0.5, 1.0, 2.0)))),
+            ground: Some(0.3),
         };
         let json = serde_json::to_value(&s).unwrap();
         assert_eq!(json["form_factors"], "raycast");
@@ -364,6 +446,35 @@ mod tests {
         assert_eq!(e.name, "weak_shot");
         let e = Settings { threshold: 1.0, ..Settings::default() }.validate(&Caps::default()).unwrap_err();
         assert_eq!(e.name, "threshold");
+        let e = Settings { ground: Some(1.0), ..Settings::default() }.validate(&Caps::default()).unwrap_err();
+        assert_eq!(e.name, "ground");
+        assert!(Settings::from_pairs([("sky", "bright".to_owned())]).unwrap_err().contains("sky"));
+    }
+
+    #[test]
+    fn sky_and_ground_read_every_way_they_are_written() {
+        #[derive(clap::Parser)]
+        struct Cli {
+            #[command(flatten)]
+            s: Settings,
+        }
+        let cli = |args: &[&str]| <Cli as clap::Parser>::try_parse_from(args).map(|c| c.s);
+        let s = cli(&["x", "--ground"]).unwrap();
+        assert_eq!(s.ground, Some(crate::scene::ground::DEFAULT_GROUND), "--ground alone");
+        assert_eq!((s.sky, Settings::default().ground), (SkyChoice::Auto, None));
+        assert_eq!(cli(&["x", "--ground", "0.25"]).unwrap().ground, Some(0.25));
+        let s = cli(&["x", "--sky", "none"]).unwrap();
+        assert_eq!(s.sky, SkyChoice::None);
+        let s = cli(&["x", "--sky", "overcast:2"]).unwrap();
+        assert_eq!(s.sky, SkyChoice::Given(Sky::Overcast(crate::color::Radiance(crate::color::Rgb::splat(2.0)))));
+        assert!(cli(&["x", "--sky", "-1"]).is_err());
+        // JSON takes a bare number for a uniform grey sky.
+        let s: Settings = serde_json::from_str(r#"{"sky": 1.5, "ground": 0.2}"#).unwrap();
+        assert_eq!(
+            (s.sky, s.ground),
+            (SkyChoice::Given(Sky::Uniform(crate::color::Radiance(crate::color::Rgb::splat(1.5)))), Some(0.2))
+        );
+        assert_eq!(serde_json::to_value(s).unwrap()["sky"], "1.5");
     }
 
     #[test]

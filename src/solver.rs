@@ -12,7 +12,9 @@
 //! Shooters are patches (groups of a few coplanar elements, [`crate::mesh::Patch`]) while elements
 //! receive: substructuring (Cohen, Greenberg, Immel & Brock 1986). Shots scale with the patch count,
 //! the picture with the element count. With one element per patch this is plain element shooting.
-//! Point lights shoot first, once each.
+//! Point lights shoot first, once each, then each sun and the sky, once each: their power is what
+//! they deliver, which joins the emitted power when they shoot (until then the solve is not
+//! converged, whatever the rest holds).
 //!
 //! What is left here is what every row source shares: choosing the shooter and the point it
 //! shoots from, overshooting, the one update of radiosity, unshot power and the energy ledger
@@ -32,7 +34,9 @@
 use crate::cancel::{CancelToken, Interrupt, Interrupted};
 use crate::color::{Irradiance, Power, Radiosity, Rgb};
 use crate::formfactor::point::{light_solid_angle, PointLightRows};
-use crate::formfactor::{Coverage, FormFactors, LightShot, PatchShot, Resolution, Row, RowSource};
+use crate::formfactor::sky::SkyRows;
+use crate::formfactor::sun::SunRows;
+use crate::formfactor::{Coverage, FormFactors, LightShot, PatchShot, Resolution, Row, RowSource, SkyShot, SunShot};
 use crate::mesh::PatchId;
 use crate::model::Model;
 use glam::DVec3;
@@ -237,12 +241,17 @@ pub struct Solver<'m> {
     /// The row source patches shoot through, and the point lights'.
     patch_rows: Box<dyn for<'a> RowSource<PatchShot<'a>> + 'm>,
     light_rows: PointLightRows,
+    sun_rows: SunRows,
+    sky_rows: SkyRows,
     /// Radiosity B_j per element, W/m².
     radiosity: Vec<Radiosity>,
     /// Unshot power ΔΦ_P per shooting patch, W.
     unshot: Vec<Power>,
     /// Power of each point light not yet shot (all of it until its one shot), W.
     light_unshot: Vec<Power>,
+    /// Suns not shot yet, and whether the sky has yet to shoot (their power is not known before).
+    sun_pending: Vec<bool>,
+    sky_pending: bool,
     shots: u64,
     /// Times each patch has shot.
     patch_shots: Vec<u32>,
@@ -276,7 +285,8 @@ impl<'m> Solver<'m> {
             unshot[e.patch.index()] += e.emission.over_area(e.area);
         }
         // A point light's power is I × the solid angle it lights: 4π, or its cone's (weighted).
-        let light_unshot: Vec<Power> = model.lights.iter().map(|l| Power(l.intensity * light_solid_angle(l))).collect();
+        let light_unshot: Vec<Power> =
+            model.lights.points.iter().map(|l| Power(l.intensity * light_solid_angle(l))).collect();
         let emitted = unshot.iter().chain(&light_unshot).fold(Power::ZERO, |a, &b| a + b);
         let total_area = mesh.element_area();
         let mean_reflectance = if total_area > 0.0 {
@@ -289,10 +299,14 @@ impl<'m> Solver<'m> {
             model,
             patch_rows: settings.form_factors.source(model, settings.hemicube),
             light_rows: PointLightRows,
+            sun_rows: SunRows::default(),
+            sky_rows: SkyRows::default(),
             settings,
             radiosity,
             unshot,
             light_unshot,
+            sun_pending: vec![true; model.lights.suns.len()],
+            sky_pending: model.lights.sky.is_some(),
             shots: 0,
             patch_shots: vec![0; mesh.patches.len()],
             row: Row::new(),
@@ -352,12 +366,21 @@ impl<'m> Solver<'m> {
 
     /// Σ |unshot power| / emitted power (channel sums). With overshooting some patches hold
     /// negative unshot power (light handed out in advance); it counts as work left all the same.
+    /// Before a sun or the sky has shot, light of unknown power is still to come: with nothing
+    /// else emitted, all of it is unshot.
     fn unshot_fraction(&self) -> f64 {
         if self.emitted_scalar > 0.0 {
             self.unshot.iter().chain(&self.light_unshot).map(|u| u.abs_sum()).sum::<f64>() / self.emitted_scalar
+        } else if self.daylight_pending() {
+            1.0
         } else {
             0.0
         }
+    }
+
+    /// Whether a sun or the sky has yet to shoot.
+    fn daylight_pending(&self) -> bool {
+        self.sky_pending || self.sun_pending.contains(&true)
     }
 
     /// The over-relaxation factor ω in use (1 = plain shooting).
@@ -404,12 +427,18 @@ impl<'m> Solver<'m> {
         }
     }
 
-    /// What shoots next: a point light not yet shot, else the patch with the most unshot power
-    /// (the first maximum of |ΔΦ|, so results do not depend on timing). `Err` when some power is
-    /// not finite: no choice is meaningful then.
+    /// What shoots next: a point light not yet shot, a sun, the sky, else the patch with the most
+    /// unshot power (the first maximum of |ΔΦ|, so results do not depend on timing). `Err` when
+    /// some power is not finite: no choice is meaningful then.
     fn pick_shooter(&self) -> Result<Option<Shooter>, StopReason> {
         if let Some(k) = self.light_unshot.iter().position(|u| u.sum() > 0.0) {
             return Ok(Some(Shooter::Light(k)));
+        }
+        if let Some(k) = self.sun_pending.iter().position(|&p| p) {
+            return Ok(Some(Shooter::Sun(k)));
+        }
+        if self.sky_pending {
+            return Ok(Some(Shooter::Sky));
         }
         let mut best = None;
         let mut best_power = 0.0;
@@ -449,7 +478,7 @@ impl<'m> Solver<'m> {
         if !(unshot.is_finite() && self.emitted_scalar.is_finite()) {
             return Some(StopReason::NotFinite);
         }
-        if unshot <= self.settings.threshold || self.emitted_scalar <= 0.0 {
+        if !self.daylight_pending() && (unshot <= self.settings.threshold || self.emitted_scalar <= 0.0) {
             return Some(StopReason::Converged);
         }
         if self.settings.max_shots.is_some_and(|m| self.shots >= m) {
@@ -476,6 +505,8 @@ impl<'m> Solver<'m> {
             };
             let result = match shooter {
                 Shooter::Light(k) => self.shoot_light(k, &interrupted),
+                Shooter::Sun(k) => self.shoot_sun(k, &interrupted),
+                Shooter::Sky => self.shoot_sky(&interrupted),
                 Shooter::Patch(p) => self.shoot(p, &interrupted),
             };
             self.elapsed = start.elapsed();
@@ -527,6 +558,7 @@ impl<'m> Solver<'m> {
         let cov = self.patch_rows.fill(self.model, &patch_shot, &mut self.row, interrupted)?;
         self.unshot[i] -= shot;
         self.distribute(shot, cov);
+        self.count_landed(shot, cov);
         self.max_row_sum = self.max_row_sum.max(cov.elements);
         self.patch_shots[i] += 1;
         Ok(cov)
@@ -552,7 +584,44 @@ impl<'m> Solver<'m> {
         let cov = self.light_rows.fill(self.model, &LightShot { light: k }, &mut self.row, interrupted)?;
         let shot = std::mem::take(&mut self.light_unshot[k]);
         self.distribute(shot, cov);
+        self.count_landed(shot, cov);
         Ok(cov)
+    }
+
+    /// The one shot of sun `k`, exactly ([`crate::formfactor::sun`]): the power it delivers joins
+    /// the emitted power and is handed out.
+    pub fn shoot_sun(&mut self, k: usize, interrupted: Interrupt<'_>) -> Result<Coverage, Interrupted> {
+        let cov = self.sun_rows.fill(self.model, &SunShot { sun: k }, &mut self.row, interrupted)?;
+        self.sun_pending[k] = false;
+        let shot = self.sun_rows.delivered();
+        self.emit(shot);
+        self.distribute(shot, cov);
+        Ok(cov)
+    }
+
+    /// The one shot of the sky ([`crate::formfactor::sky`]), as [`Solver::shoot_sun`].
+    pub fn shoot_sky(&mut self, interrupted: Interrupt<'_>) -> Result<Coverage, Interrupted> {
+        let cov = self.sky_rows.fill(self.model, &SkyShot, &mut self.row, interrupted)?;
+        self.sky_pending = false;
+        let shot = self.sky_rows.delivered();
+        self.emit(shot);
+        self.distribute(shot, cov);
+        Ok(cov)
+    }
+
+    /// Books light whose power became known at its shot (a sun's, the sky's) as emitted and unshot.
+    fn emit(&mut self, power: Power) {
+        self.energy.emitted += power;
+        self.energy.unshot += power;
+        self.emitted_scalar += power.sum();
+    }
+
+    /// Counts a shot of light the scene may lose (a patch's, a point light's) into the fraction of
+    /// shot power that lands, which the ambient term assumes for the unshot power. The sun and the
+    /// sky deliver only what lands by definition, so they would make an open scene look closed.
+    fn count_landed(&mut self, shot: Power, cov: Coverage) {
+        self.landed_scalar += (shot * cov.elements).sum();
+        self.shot_scalar += shot.sum();
     }
 
     /// Hands `shot` (W) out along the current row, for every kind of shooter alike: receiver `j`
@@ -582,8 +651,6 @@ impl<'m> Solver<'m> {
         e.escaped += shot * cov.escaped;
         e.absorbed += landed - reflected + shot * cov.occluders;
         e.unshot = e.unshot - shot + reflected;
-        self.landed_scalar += landed.sum();
-        self.shot_scalar += shot.sum();
         self.shots += 1;
         self.last = Some((shot, cov));
     }
@@ -662,11 +729,13 @@ pub struct LastShot<'a> {
     pub row: &'a [(crate::mesh::ElementId, f64)],
 }
 
-/// What shoots: a patch, or a point light not shot yet.
+/// What shoots: a patch, or a point light, a sun or the sky not shot yet.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 enum Shooter {
     Patch(PatchId),
     Light(usize),
+    Sun(usize),
+    Sky,
 }
 
 #[cfg(test)]

@@ -58,6 +58,14 @@ impl Visibility {
         self.bvh.ray_traverse_miss(ray, |r, id| self.tris[id].intersect(r))
     }
 
+    /// Whether the ray from `a` (lifted off its surface along `na`) in unit direction `dir` leaves
+    /// the scene without meeting a face: a shadow ray towards the sun or the sky.
+    pub fn escapes(&self, a: DVec3, na: DVec3, dir: DVec3) -> bool {
+        let a = a + na * self.offset - self.origin;
+        let ray = Ray::new(Vec3A::from(a.as_vec3()), Vec3A::from(dir.as_vec3()), self.offset as f32, f32::INFINITY);
+        self.bvh.ray_traverse_miss(ray, |r, id| self.tris[id].intersect(r))
+    }
+
     /// The first face hit by the ray from `a` (lifted off its surface along `na`) in unit direction
     /// `dir`: its index in the mesh and the distance.
     pub fn first_hit(&self, a: DVec3, na: DVec3, dir: DVec3) -> Option<(usize, f64)> {
@@ -70,8 +78,9 @@ impl Visibility {
     }
 }
 
-/// Directions over the upper hemisphere (z up), cosine-distributed, from a Fibonacci spiral.
-fn hemisphere_directions(n: usize) -> Vec<DVec3> {
+/// Directions over the upper hemisphere (z up), cosine-distributed, from a Fibonacci spiral: the
+/// `k`-th of `n` at radius `√((k + ½)/n)` and azimuth `k` golden angles, lifted onto the sphere.
+pub(crate) fn hemisphere_directions(n: usize) -> Vec<DVec3> {
     let golden = std::f64::consts::PI * (3.0 - 5f64.sqrt());
     (0..n)
         .map(|k| {

@@ -13,7 +13,9 @@
 //!   Winget 1989);
 //! * [`raycast`] — exact factors for every receiver, no hemicube.
 //!
-//! Point lights ([`LightShot`]) are shot once each, exactly, by [`point`].
+//! Point lights ([`LightShot`]) are shot once each, exactly, by [`point`]; directional lights
+//! ([`SunShot`]) by [`sun`], and the sky ([`SkyShot`]) by [`sky`], whose power is what they
+//! deliver to the scene (known once their row is).
 //!
 //! Invariant of every source: the row's entries are non-negative and `Σ_j F_ij + occluders +
 //! escaped = 1` (to rounding), so no shot creates or loses energy.
@@ -22,6 +24,8 @@ pub mod hemicube;
 pub mod hybrid;
 pub mod point;
 pub mod raycast;
+pub mod sky;
+pub mod sun;
 
 pub use crate::hemicube::{Coverage, Resolution};
 
@@ -66,11 +70,22 @@ pub struct PatchShot<'a> {
     pub member_power: f64,
 }
 
-/// One shot of point light `light` (an index into [`Model::lights`]).
+/// One shot of point light `light` (an index into the model's [`crate::scene::Lights::points`]).
 #[derive(Clone, Copy, Debug)]
 pub struct LightShot {
     pub light: usize,
 }
+
+/// The one shot of directional light `sun` (an index into the model's
+/// [`crate::scene::Lights::suns`]).
+#[derive(Clone, Copy, Debug)]
+pub struct SunShot {
+    pub sun: usize,
+}
+
+/// The one shot of the model's sky.
+#[derive(Clone, Copy, Debug)]
+pub struct SkyShot;
 
 /// Form factor methods for patch shooters (`--form-factors`). Adding one is one file in this
 /// module and one arm in [`FormFactors::source`].
@@ -147,3 +162,17 @@ pub(crate) fn element_factor(vis: &Visibility, e: &Element, c: DVec3, n: DVec3, 
 
 /// How many receivers a loop over elements handles between two interrupt checks.
 pub(crate) const INTERRUPT_CHECK_EVERY: usize = 4096;
+
+/// The centroids of the `n²` triangles of the subdivision of triangle `p` into `n` strips along
+/// each edge: points spread evenly over it, each standing for `1/n²` of its area (the midpoint
+/// rule of the subdivision).
+pub(crate) fn spread_points(p: &[DVec3; 3], n: usize) -> impl Iterator<Item = DVec3> + '_ {
+    let step = 1.0 / n as f64;
+    (0..n).flat_map(move |i| {
+        (0..n - i).flat_map(move |j| {
+            let up = [(i as f64 + 1.0 / 3.0) * step, (j as f64 + 1.0 / 3.0) * step];
+            let down = (i + j + 1 < n).then_some([(i as f64 + 2.0 / 3.0) * step, (j as f64 + 2.0 / 3.0) * step]);
+            std::iter::once(up).chain(down).map(move |[a, b]| p[0] + (p[1] - p[0]) * a + (p[2] - p[0]) * b)
+        })
+    })
+}

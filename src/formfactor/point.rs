@@ -51,7 +51,7 @@ impl RowSource<LightShot> for PointLightRows {
         interrupted: Interrupt<'_>,
     ) -> Result<Coverage, Interrupted> {
         let (mesh, accel) = (&model.mesh, &model.accel);
-        let light = &model.lights[shot.light];
+        let light = &model.lights.points[shot.light];
         let eye = light.position.as_dvec3();
         row.clear();
         let mut landed = 0.0f64;

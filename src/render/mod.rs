@@ -7,7 +7,10 @@
 //! direction), so a pixel here is directly comparable with a path tracer's. Each pixel is the
 //! average over its square footprint, estimated from `s × s` samples (one per cell of a regular
 //! grid, in an n-rooks arrangement, [`sample_offsets`]) — the same quantity as a box-filtered
-//! path-traced pixel. Alpha is the fraction of the footprint covered.
+//! path-traced pixel. Alpha is the fraction of the footprint covered; a sample that sees no
+//! surface shows the sky's radiance in its direction when the scene has a sky (black otherwise), so
+//! RGB is the footprint average of what the camera sees and alpha still says how much of it is
+//! the scene.
 //!
 //! Single-sided faces seen from behind are culled, as glTF specifies for `doubleSided: false`.
 //! The image is rendered in horizontal bands, in parallel, so memory stays bounded at any size.
@@ -18,7 +21,7 @@ use crate::color::Radiosity;
 use crate::mesh::{Mesh, NO_ELEMENT};
 use crate::model::Model;
 use crate::raster::{self, Classify, ClipVertex, Plane, Polygon, ScreenVertex, Viewport};
-use crate::scene::{Camera, Projection};
+use crate::scene::{Camera, Projection, Sky};
 use glam::DVec3;
 use rayon::prelude::*;
 
@@ -85,10 +88,11 @@ pub fn render(model: &Model, radiosity: &[Radiosity], camera: &Camera, settings:
     let tris = project(&model.mesh, &view, &radiance, w, h);
     let bins = bin_by_band(&tris, h);
     let offsets = sample_offsets(s);
+    let background = model.lights.sky.map(|sky| Background { sky, view: &view, width: w, height: h });
     let mut pixels = vec![[0.0f32; 4]; w * h];
     pixels.par_chunks_mut(BAND_ROWS * w).zip(bins.par_iter()).enumerate().for_each(|(band, (out, bin))| {
         let row0 = band * BAND_ROWS;
-        rasterise_band(&tris, bin, &offsets, w, row0..(row0 + BAND_ROWS).min(h), out);
+        rasterise_band(&tris, bin, &offsets, background.as_ref(), w, row0..(row0 + BAND_ROWS).min(h), out);
     });
     LinearImage { width: w, height: h, pixels }
 }
@@ -175,13 +179,38 @@ fn bin_by_band(tris: &[ScreenTri], h: usize) -> Vec<Vec<u32>> {
     bins
 }
 
+/// What a sample that sees no surface shows: the sky's radiance in the direction it looks.
+struct Background<'a> {
+    sky: Sky,
+    view: &'a View,
+    width: usize,
+    height: usize,
+}
+
+impl Background<'_> {
+    /// The radiance seen through raster point `(x, y)` (pixels from the top left), W·m⁻²·sr⁻¹.
+    fn at(&self, x: f64, y: f64) -> [f32; 3] {
+        let v = self.view;
+        let dir = if v.perspective {
+            let ndc_x = 2.0 * x / self.width as f64 - 1.0;
+            let ndc_y = 1.0 - 2.0 * y / self.height as f64;
+            (v.forward + v.right * (ndc_x / v.scale_x) + v.up * (ndc_y / v.scale_y)).normalize()
+        } else {
+            v.forward
+        };
+        self.sky.radiance_from(dir).map(|c| c.min(MAX_RADIANCE)).0.to_f32()
+    }
+}
+
 /// Renders one band of rows into `out`: for each sample offset a z-buffered pass over the band's
-/// triangles (perspective-correct colour), then the box-filter average of the samples; alpha is
-/// the fraction of samples covered.
+/// triangles (perspective-correct colour), then the box-filter average of the samples (a sample
+/// that sees nothing counts the `background`'s radiance, or none); alpha is the fraction of samples
+/// covered.
 fn rasterise_band(
     tris: &[ScreenTri],
     bin: &[u32],
     offsets: &[(f32, f32)],
+    background: Option<&Background<'_>>,
     w: usize,
     rows: std::ops::Range<usize>,
     out: &mut [[f32; 4]],
@@ -221,12 +250,18 @@ fn rasterise_band(
                 }
             });
         }
-        for ((a, d), c) in acc.iter_mut().zip(&depth).zip(&color) {
+        for (i, ((a, d), c)) in acc.iter_mut().zip(&depth).zip(&color).enumerate() {
             if *d > f32::NEG_INFINITY {
                 a[0] += c[0];
                 a[1] += c[1];
                 a[2] += c[2];
                 a[3] += 1.0;
+            } else if let Some(bg) = background {
+                let (x, y) = (i % w, row0 + i / w);
+                let l = bg.at(x as f64 + f64::from(ox), y as f64 + f64::from(oy));
+                a[0] += l[0];
+                a[1] += l[1];
+                a[2] += l[2];
             }
         }
     }

@@ -312,7 +312,6 @@ fn local_matrix(node: &gltf::Node, file: &str, named: &Named) -> Result<DMat4, S
 
 #[derive(Default)]
 struct Ignored {
-    punctual_lights: usize,
     skins: usize,
     animations: bool,
     morph_targets: usize,
@@ -924,14 +923,20 @@ impl<'a> Importer<'a> {
         uvs
     }
 
-    /// Point and spot lights become point sources; directional lights are skipped (a warning).
+    /// Point and spot lights become point sources, directional lights suns.
     fn light(&mut self, node: &Named, light: &gltf::khr_lights_punctual::Light, world: &DMat4) {
         let intensity = Rgb::from_f32(light.color()) * f64::from(light.intensity());
         let position = world.transform_point3(DVec3::ZERO);
         let axis = world.transform_vector3(DVec3::NEG_Z).normalize_or_zero();
         let spot = match light.kind() {
             gltf::khr_lights_punctual::Kind::Directional => {
-                self.ignored.punctual_lights += 1;
+                if !(intensity.is_finite() && intensity.min_channel() >= 0.0) || axis == DVec3::ZERO {
+                    self.material_warnings
+                        .push(format!("node {node}: light with non-finite or negative values skipped"));
+                    return;
+                }
+                let irradiance = crate::color::Irradiance(intensity);
+                self.scene.lights.suns.push(super::Sun { node: node.clone(), direction: axis, irradiance });
                 return;
             }
             gltf::khr_lights_punctual::Kind::Point => None,
@@ -947,7 +952,12 @@ impl<'a> Importer<'a> {
             self.material_warnings.push(format!("node {node}: light with non-finite or negative values skipped"));
             return;
         }
-        self.scene.lights.push(super::PointLight { node: node.clone(), position: position.as_vec3(), intensity, spot });
+        self.scene.lights.points.push(super::PointLight {
+            node: node.clone(),
+            position: position.as_vec3(),
+            intensity,
+            spot,
+        });
     }
 
     fn camera(&mut self, node: &Named, cam: &gltf::Camera, world: &DMat4) -> Result<(), SceneError> {
@@ -1011,12 +1021,6 @@ impl<'a> Importer<'a> {
             w.push(format!(
                 "{} primitive(s) have unusable NORMAL data (wrong type or count, or zero/non-finite vectors); geometric normals used",
                 self.dropped_normals
-            ));
-        }
-        if ig.punctual_lights > 0 {
-            w.push(format!(
-                "{} directional KHR_lights_punctual light(s) ignored: only point and spot lights and emissive surfaces emit",
-                ig.punctual_lights
             ));
         }
         if ig.skins > 0 || ig.animations || ig.morph_targets > 0 {

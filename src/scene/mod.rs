@@ -7,14 +7,17 @@
 
 mod error;
 mod gltf;
+pub mod ground;
+pub mod sky;
 pub mod texture;
 mod uri;
 
 pub use error::SceneError;
 pub use gltf::{load_file, load_slice, ImportLimits};
+pub use sky::Sky;
 pub use uri::{DirResolver, MapResolver, NoExternal, Resolve};
 
-use crate::color::{Radiance, Rgb};
+use crate::color::{Irradiance, Radiance, Rgb};
 use glam::{DVec3, Vec3};
 
 /// Largest diffuse reflectance accepted per channel. A closed scene with ρ = 1 absorbs nothing and the
@@ -166,6 +169,43 @@ impl Spot {
     }
 }
 
+/// A `KHR_lights_punctual` directional light: the sun, parallel light from infinitely far away.
+///
+/// The file gives `intensity` in lux; the pipeline is linear, so `color × intensity` is taken as the
+/// irradiance `E⊥` (W/m² per channel) on a surface facing the light, in the same
+/// photometric-as-radiometric convention as emissive strength in nits. A surface whose normal makes
+/// the angle θ with the way to the light receives `E⊥ cos θ` where it is not in shadow.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Sun {
+    pub node: Named,
+    /// Unit direction the light travels: the light node's local −Z in world space.
+    pub direction: DVec3,
+    /// `E⊥` = colour × intensity, W/m².
+    pub irradiance: Irradiance,
+}
+
+/// Everything that lights a scene besides its emissive surfaces.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Lights {
+    /// Point and spot lights.
+    pub points: Vec<PointLight>,
+    /// Directional lights.
+    pub suns: Vec<Sun>,
+    /// The sky, if the scene is lit by one (a job setting, never read from the file).
+    pub sky: Option<Sky>,
+}
+
+impl Lights {
+    /// How many lights there are (the sky counts as one).
+    pub fn count(&self) -> usize {
+        self.points.len() + self.suns.len() + usize::from(self.sky.is_some())
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.count() == 0
+    }
+}
+
 /// A view of the scene in world space (right-handed; the camera looks along `forward`).
 #[derive(Clone, Debug, PartialEq)]
 pub struct Camera {
@@ -241,8 +281,8 @@ pub struct Scene {
     pub cameras: Vec<Camera>,
     /// Decoded images that materials refer to.
     pub textures: Vec<texture::Texture>,
-    /// Point and spot lights.
-    pub lights: Vec<PointLight>,
+    /// Point, spot and directional lights, and the sky.
+    pub lights: Lights,
     pub stats: SceneStats,
     /// Non-fatal problems, in the order they were found.
     pub warnings: Vec<String>,
@@ -353,8 +393,8 @@ impl Scene {
         }
     }
 
-    /// Number of surfaces whose material emits, plus point lights.
+    /// Number of surfaces whose material emits, plus the lights (the sky counts as one).
     pub fn emitter_count(&self) -> usize {
-        self.surfaces.iter().filter(|s| self.materials[s.material].is_emitter()).count() + self.lights.len()
+        self.surfaces.iter().filter(|s| self.materials[s.material].is_emitter()).count() + self.lights.count()
     }
 }

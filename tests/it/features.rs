@@ -114,7 +114,7 @@ fn lit_floor(light: serde_json::Value) -> hemirad::scene::Scene {
 #[test]
 fn point_light_irradiance_follows_the_inverse_square_law() {
     let scene = lit_floor(serde_json::json!({"type": "point", "intensity": 10.0, "color": [1.0, 0.5, 0.25]}));
-    assert_eq!(scene.lights.len(), 1);
+    assert_eq!(scene.lights.points.len(), 1);
     let model = Model::of(&scene, &MeshSettings::new(4000));
     let mesh = &model.mesh;
     let mut solver =

@@ -155,7 +155,7 @@ fn build(soup: &Soup) -> Scene {
             }
         }
     }
-    scene.lights = soup.lights.clone();
+    scene.lights.points = soup.lights.clone();
     scene
 }
 

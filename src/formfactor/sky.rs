@@ -1,0 +1,153 @@
+//! The sky's row: every element receives the sky it sees, in one shot.
+//!
+//! A sky `L(ω) = L₀ g(ω)` ([`crate::scene::Sky`]) gives element `j` (unit normal `n_j`) the
+//! irradiance `H_j = L₀ ∫ g(ω) max(0, n_j·ω) V_j(ω) dω`, `V_j` = 1 where the direction is open to
+//! the sky. It is estimated as
+//!
+//! `H_j = L₀ G(n_j) Σ_k g(ω_k) V_j(ω_k) / Σ_k g(ω_k)`,
+//!
+//! `G(n) = ∫ g max(0, n·ω) dω` the closed form for the whole sky ([`crate::scene::Sky::open_factor`]),
+//! over [`SKY_RAYS`] cosine-distributed directions `ω_k` about `n_j` (a Fibonacci spiral, turned
+//! about the normal by an angle of the element's own), each traced from one of the element's
+//! spread sample points: a ratio of the sky seen to the sky there is, so that an unoccluded
+//! element gets its closed form exactly (a plate under a uniform sky shows `B = ρπL₀`) and only
+//! the occluded part is sampled. The sky's power is what it delivers, `Φ = Σ_j H_j A_j`; its row
+//! `F_j = H_j A_j / Φ` lands whole, and what is reflected out of the scene afterwards escapes back
+//! to it.
+//!
+//! Rays, not the shooting patches' hemicubes, find what each element sees of the sky: a hemicube's
+//! empty pixels do tell which directions escape, but from one point per shooting patch and only
+//! when that patch shoots — after it has been lit, which under a sky is all at once — so the sky's
+//! shading would have the patches' resolution, not the elements', and every patch would need a
+//! hemicube of its own before the first shot. The rays give every element its own sky at a fixed
+//! cost per element, and any sky distribution is one weight per ray.
+
+use super::{spread_points, Coverage, Row, RowSource, SkyShot, INTERRUPT_CHECK_EVERY};
+use crate::accel::visibility::hemisphere_directions;
+use crate::cancel::{Interrupt, Interrupted};
+use crate::color::Power;
+use crate::mesh::ElementId;
+use crate::model::Model;
+use crate::scene::Sky;
+use glam::DVec3;
+use rayon::prelude::*;
+use std::sync::atomic::{AtomicBool, Ordering};
+
+/// Rays per element. The visible fraction of a partly occluded element is a quadrature over this
+/// many directions, whose error falls about as `SKY_RAYS^(−3/4)` for an occluder with a straight
+/// edge (a low-discrepancy set); the measurements behind the number are in the README
+/// ("Sun and sky").
+pub const SKY_RAYS: usize = 256;
+
+/// Sample points per element the rays start from, as strips along each edge (see
+/// [`super::spread_points`]); ray `k` starts from point `k mod SKY_ORIGINS`.
+const SKY_STRIPS: usize = 4;
+const SKY_ORIGINS: usize = SKY_STRIPS * SKY_STRIPS;
+
+/// The turn of element `j`'s spiral about its normal, radians: a golden-ratio (Weyl) sequence, so
+/// neighbouring elements sample different directions and their errors do not line up into bands,
+/// while the same mesh always gets the same rays.
+fn turn(j: usize) -> f64 {
+    const GOLDEN: f64 = 0.618_033_988_749_894_9;
+    (j as f64 * GOLDEN).fract() * std::f64::consts::TAU
+}
+
+/// The sky row source; keeps the power its last row delivers.
+pub struct SkyRows {
+    /// Cosine-distributed directions about +z.
+    directions: Vec<DVec3>,
+    delivered: Power,
+}
+
+impl Default for SkyRows {
+    fn default() -> Self {
+        SkyRows { directions: hemisphere_directions(SKY_RAYS), delivered: Power::ZERO }
+    }
+}
+
+impl SkyRows {
+    /// The power the last filled row hands out, W: what the sky delivers to the scene.
+    pub fn delivered(&self) -> Power {
+        self.delivered
+    }
+
+    /// `∫ g max(0, n·ω) V dω` seen by every element (sr; the irradiance per unit of the sky's
+    /// scale), or `Err` when interrupted. Buried elements see nothing.
+    pub fn sky_factors(&self, model: &Model, sky: &Sky, interrupted: Interrupt<'_>) -> Result<Vec<f64>, Interrupted> {
+        let (mesh, accel) = (&model.mesh, &model.accel);
+        let stop = AtomicBool::new(false);
+        let factors = mesh
+            .elements
+            .par_iter()
+            .enumerate()
+            .map(|(j, e)| {
+                if j % INTERRUPT_CHECK_EVERY == INTERRUPT_CHECK_EVERY - 1 && interrupted() {
+                    stop.store(true, Ordering::Relaxed);
+                }
+                let open = sky.open_factor(e.normal);
+                if open <= 0.0 || accel.is_buried(ElementId(j as u32)) || stop.load(Ordering::Relaxed) {
+                    return 0.0;
+                }
+                let (ux, uy) = e.normal.any_orthonormal_pair();
+                let (sin, cos) = turn(j).sin_cos();
+                let (tx, ty) = (ux * cos + uy * sin, uy * cos - ux * sin);
+                let origins: Vec<DVec3> = spread_points(&mesh.polygon(e), SKY_STRIPS).collect();
+                let (mut seen, mut all) = (0.0, 0.0);
+                for (k, d) in self.directions.iter().enumerate() {
+                    let dir = tx * d.x + ty * d.y + e.normal * d.z;
+                    let g = sky.shape(dir);
+                    if g <= 0.0 {
+                        continue;
+                    }
+                    all += g;
+                    if accel.visibility.escapes(origins[k % SKY_ORIGINS], e.normal, dir) {
+                        seen += g;
+                    }
+                }
+                if all > 0.0 {
+                    open * seen / all
+                } else {
+                    0.0
+                }
+            })
+            .collect();
+        if stop.into_inner() {
+            Err(Interrupted)
+        } else {
+            Ok(factors)
+        }
+    }
+}
+
+impl RowSource<SkyShot> for SkyRows {
+    fn fill(
+        &mut self,
+        model: &Model,
+        _shot: &SkyShot,
+        row: &mut Row,
+        interrupted: Interrupt<'_>,
+    ) -> Result<Coverage, Interrupted> {
+        row.clear();
+        self.delivered = Power::ZERO;
+        let Some(sky) = model.lights.sky else {
+            return Ok(Coverage { elements: 0.0, occluders: 0.0, escaped: 1.0 });
+        };
+        let factors = self.sky_factors(model, &sky, interrupted)?;
+        let mesh = &model.mesh;
+        // Σ_j A_j ∫ g cos V dω, m² sr.
+        let total: f64 = factors.iter().zip(&mesh.elements).map(|(f, e)| f * e.area).sum();
+        if !(total > 0.0 && total.is_finite()) {
+            return Ok(Coverage { elements: 0.0, occluders: 0.0, escaped: 1.0 });
+        }
+        row.extend(
+            factors
+                .iter()
+                .zip(&mesh.elements)
+                .enumerate()
+                .filter(|(_, (&f, _))| f > 0.0)
+                .map(|(j, (f, e))| (ElementId(j as u32), f * e.area / total)),
+        );
+        self.delivered = Power(sky.scale().0 * total);
+        Ok(Coverage { elements: 1.0, occluders: 0.0, escaped: 0.0 })
+    }
+}

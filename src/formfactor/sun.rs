@@ -1,0 +1,96 @@
+//! Rows of directional lights (the sun), shot once each, exactly.
+//!
+//! A sun of irradiance `E⊥` (W/m² on a surface facing it, [`crate::scene::Sun`]) travelling along
+//! `d` delivers to element `j` of area `A_j` and unit normal `n_j` the power
+//!
+//! `Φ_j = E⊥ max(0, −n_j·d) V_j A_j`,
+//!
+//! with `V_j` the fraction of the element in light: of [`SUN_SAMPLES`] points spread evenly over
+//! it, those whose shadow ray towards the sun leaves the scene. Its power is what it delivers,
+//! `Φ = Σ_j Φ_j` (light passing the scene by is no part of it), so its row `F_j = Φ_j / Φ` lands
+//! whole. A plate turned θ away from the sun receives `E⊥ cos θ` exactly: parallel light has no
+//! proximity or aliasing error, only the quantised visible fraction of the elements a shadow's edge
+//! crosses.
+//!
+//! Shadow rays, not an orthographic item buffer over the scene's bounds: the rays see each element
+//! at its own sample points whatever its size, where a buffer's pixels would have to be smaller
+//! than the smallest element's footprint; their cost (`SUN_SAMPLES` rays per lit element, in
+//! parallel) is a small part of a solve (README, "Sun and sky").
+
+use super::{spread_points, Coverage, Row, RowSource, SunShot, INTERRUPT_CHECK_EVERY};
+use crate::cancel::{Interrupt, Interrupted};
+use crate::color::Power;
+use crate::mesh::ElementId;
+use crate::model::Model;
+use rayon::prelude::*;
+use std::sync::atomic::{AtomicBool, Ordering};
+
+/// Points per element the visible fraction is sampled at, as strips along each edge (`n²`
+/// points): 16, so a shadow's edge is placed to a sixteenth of the area of each element it crosses.
+pub const SUN_STRIPS: usize = 4;
+pub const SUN_SAMPLES: usize = SUN_STRIPS * SUN_STRIPS;
+
+/// The sun row source; keeps the power its last row delivers.
+#[derive(Default)]
+pub struct SunRows {
+    delivered: Power,
+}
+
+impl SunRows {
+    /// The power the last filled row hands out, W: what the sun delivers to the scene.
+    pub fn delivered(&self) -> Power {
+        self.delivered
+    }
+}
+
+/// `max(0, −n·d) V A` of every element (m², the area it presents to the light, in light), or
+/// `Err` when interrupted. Buried elements receive nothing.
+pub(crate) fn lit_areas(model: &Model, sun: usize, interrupted: Interrupt<'_>) -> Result<Vec<f64>, Interrupted> {
+    let (mesh, accel) = (&model.mesh, &model.accel);
+    let to_sun = -model.lights.suns[sun].direction;
+    let stop = AtomicBool::new(false);
+    let lit = mesh
+        .elements
+        .par_iter()
+        .enumerate()
+        .map(|(j, e)| {
+            if j % INTERRUPT_CHECK_EVERY == INTERRUPT_CHECK_EVERY - 1 && interrupted() {
+                stop.store(true, Ordering::Relaxed);
+            }
+            let cos = e.normal.dot(to_sun);
+            if cos <= 0.0 || accel.is_buried(ElementId(j as u32)) || stop.load(Ordering::Relaxed) {
+                return 0.0;
+            }
+            let p = mesh.polygon(e);
+            let seen = spread_points(&p, SUN_STRIPS).filter(|&x| accel.visibility.escapes(x, e.normal, to_sun)).count();
+            cos * e.area * seen as f64 / SUN_SAMPLES as f64
+        })
+        .collect();
+    if stop.into_inner() {
+        Err(Interrupted)
+    } else {
+        Ok(lit)
+    }
+}
+
+impl RowSource<SunShot> for SunRows {
+    fn fill(
+        &mut self,
+        model: &Model,
+        shot: &SunShot,
+        row: &mut Row,
+        interrupted: Interrupt<'_>,
+    ) -> Result<Coverage, Interrupted> {
+        row.clear();
+        self.delivered = Power::ZERO;
+        let lit = lit_areas(model, shot.sun, interrupted)?;
+        let total: f64 = lit.iter().sum();
+        if !(total > 0.0 && total.is_finite()) {
+            // Nothing faces it: it delivers nothing.
+            return Ok(Coverage { elements: 0.0, occluders: 0.0, escaped: 1.0 });
+        }
+        row.extend(lit.iter().enumerate().filter(|(_, &a)| a > 0.0).map(|(j, &a)| (ElementId(j as u32), a / total)));
+        self.delivered = model.lights.suns[shot.sun].irradiance.over_area(total);
+        Ok(Coverage { elements: 1.0, occluders: 0.0, escaped: 0.0 })
+    }
+}
