@@ -52,6 +52,8 @@ paths:
         - {name: form_factors, in: query, schema: {$ref: '#/components/schemas/SettingsInput/properties/form_factors'}}
         - {name: weak_shot, in: query, schema: {$ref: '#/components/schemas/SettingsInput/properties/weak_shot'}}
         - {name: strong_shot, in: query, schema: {$ref: '#/components/schemas/SettingsInput/properties/strong_shot'}}
+        - {name: sky, in: query, schema: {$ref: '#/components/schemas/SettingsInput/properties/sky'}}
+        - {name: ground, in: query, schema: {$ref: '#/components/schemas/SettingsInput/properties/ground'}}
         - name: dry_run
           in: query
           description: Validate and mesh the scene and return its statistics without queueing.
@@ -507,11 +509,22 @@ components:
           maximum: 1
           default: 0.005
           description: 'Shots carrying more than this fraction of the emitted power render the hemicube at twice the resolution (0: never).'
+        sky:
+          oneOf:
+            - {type: string, minLength: 1}
+            - {type: number, minimum: 0, maximum: 1000000000}
+          default: auto
+          description: 'Sky radiance in W/(m² sr): `L` or `R,G,B` (uniform over the whole sphere, each at most 1e9), `overcast:L` or `overcast:R,G,B` (CIE overcast sky of zenith radiance L), `none`, or `auto` (a uniform sky of radiance 1 for a scene with no emissive surface and no light of its own, else none).'
+        ground:
+          type: number
+          minimum: 0
+          maximum: 0.999
+          description: 'Add a diffuse ground of this reflectance under the scene''s bounding box, reaching far enough to catch its shadows (the CLI''s `--ground` alone: 0.5); absent: no ground.'
       additionalProperties: false
     Settings:
       type: object
       description: The settings in force, defaults and server limits applied (`null` where a setting follows from others).
-      required: [width, height, elements, patch_elements, hemicube, threshold, max_shots, time_limit, camera, supersample, exposure, tonemap, seed, fixed_hemicube, overshoot, adaptive, form_factors, weak_shot, strong_shot]
+      required: [width, height, elements, patch_elements, hemicube, threshold, max_shots, time_limit, camera, supersample, exposure, tonemap, seed, fixed_hemicube, overshoot, adaptive, form_factors, weak_shot, strong_shot, sky, ground]
       properties:
         width:
           type: [integer, 'null']
@@ -614,6 +627,17 @@ components:
           maximum: 1
           default: 0.005
           description: 'Shots carrying more than this fraction of the emitted power render the hemicube at twice the resolution (0: never).'
+        sky:
+          oneOf:
+            - {type: string, minLength: 1}
+            - {type: number, minimum: 0, maximum: 1000000000}
+          default: auto
+          description: 'Sky radiance in W/(m² sr): `L` or `R,G,B` (uniform over the whole sphere, each at most 1e9), `overcast:L` or `overcast:R,G,B` (CIE overcast sky of zenith radiance L), `none`, or `auto` (a uniform sky of radiance 1 for a scene with no emissive surface and no light of its own, else none).'
+        ground:
+          type: [number, 'null']
+          minimum: 0
+          maximum: 0.999
+          description: 'Add a diffuse ground of this reflectance under the scene''s bounding box, reaching far enough to catch its shadows (the CLI''s `--ground` alone: 0.5); absent: no ground.'
       additionalProperties: false
     Scene:
       type: object

@@ -60,10 +60,16 @@ impl Visibility {
 
     /// Whether the ray from `a` (lifted off its surface along `na`) in unit direction `dir` leaves
     /// the scene without meeting a face: a shadow ray towards the sun or the sky.
+    ///
+    /// Faces are tested watertight ([`Watertight`]), not with the BVH crate's Möller–Trumbore
+    /// test: a sun straight above an axis-aligned mesh sends its rays exactly through the edges
+    /// of the faces above, where Möller–Trumbore can miss both faces sharing the edge and let light
+    /// through a closed surface.
     pub fn escapes(&self, a: DVec3, na: DVec3, dir: DVec3) -> bool {
         let a = a + na * self.offset - self.origin;
         let ray = Ray::new(Vec3A::from(a.as_vec3()), Vec3A::from(dir.as_vec3()), self.offset as f32, f32::INFINITY);
-        self.bvh.ray_traverse_miss(ray, |r, id| self.tris[id].intersect(r))
+        let test = Watertight::new(a.as_vec3().as_dvec3(), dir.as_vec3().as_dvec3());
+        self.bvh.ray_traverse_miss(ray, |r, id| test.intersect(&self.tris[id], r))
     }
 
     /// The first face hit by the ray from `a` (lifted off its surface along `na`) in unit direction
@@ -75,6 +81,64 @@ impl Visibility {
         self.bvh
             .ray_traverse(ray, &mut hit, |r, id| self.tris[id].intersect(r))
             .then(|| (self.bvh.primitive_indices[hit.primitive_id as usize] as usize, f64::from(hit.t)))
+    }
+}
+
+/// Watertight ray/triangle intersection (Woop, Benthin & Wald 2013, "Watertight ray/triangle
+/// intersection", JCGT 2(1)): the triangle is sheared into the ray's frame (the ray along +z), and
+/// its three 2D edge functions are evaluated at the origin. Each edge function depends only on the
+/// edge's two vertices and flips sign exactly when the edge is reversed, so a ray through an edge
+/// shared by two faces is never outside both; a zero counts as inside. In f64 from f32 vertices,
+/// so no fallback for ties is needed.
+struct Watertight {
+    origin: DVec3,
+    /// The axis the ray is most along, and the two others (swapped to keep the frame's winding).
+    k: [usize; 3],
+    shear: DVec3,
+}
+
+impl Watertight {
+    fn new(origin: DVec3, dir: DVec3) -> Self {
+        let a = dir.abs();
+        let kz = if a.x >= a.y && a.x >= a.z {
+            0
+        } else if a.y >= a.z {
+            1
+        } else {
+            2
+        };
+        let (mut kx, mut ky) = ((kz + 1) % 3, (kz + 2) % 3);
+        if dir[kz] < 0.0 {
+            std::mem::swap(&mut kx, &mut ky);
+        }
+        let shear = DVec3::new(dir[kx] / dir[kz], dir[ky] / dir[kz], 1.0 / dir[kz]);
+        Watertight { origin, k: [kx, ky, kz], shear }
+    }
+
+    /// The hit distance within the ray's `[tmin, tmax]`, or infinity.
+    fn intersect(&self, tri: &Triangle, ray: &Ray) -> f32 {
+        let [kx, ky, kz] = self.k;
+        let sheared = |v: Vec3A| {
+            let p = DVec3::from(v.to_array().map(f64::from)) - self.origin;
+            (p[kx] - self.shear.x * p[kz], p[ky] - self.shear.y * p[kz], self.shear.z * p[kz])
+        };
+        let (a, b, c) = (sheared(tri.v0), sheared(tri.v1), sheared(tri.v2));
+        let u = c.0 * b.1 - c.1 * b.0;
+        let v = a.0 * c.1 - a.1 * c.0;
+        let w = b.0 * a.1 - b.1 * a.0;
+        if (u < 0.0 || v < 0.0 || w < 0.0) && (u > 0.0 || v > 0.0 || w > 0.0) {
+            return f32::INFINITY;
+        }
+        let det = u + v + w;
+        if det == 0.0 {
+            return f32::INFINITY;
+        }
+        let t = ((u * a.2 + v * b.2 + w * c.2) / det) as f32;
+        if t >= ray.tmin && t <= ray.tmax {
+            t
+        } else {
+            f32::INFINITY
+        }
     }
 }
 

@@ -6,6 +6,7 @@ mod cancel;
 mod cli;
 mod closed;
 mod common;
+mod daylight;
 mod features;
 mod fuzz_regressions;
 mod hard;

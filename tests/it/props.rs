@@ -1,15 +1,18 @@
 //! Property test over random triangle soups built in code (`Scene::add_material` / `add_surface`):
 //! degenerate triangles, huge and tiny coordinates (to the 1e9 m limit and past it, denormals),
 //! NaN and infinities, duplicated and coplanar overlapping faces, reflectance from 0 to 1, emission
-//! from 0 to very bright, single- and double-sided, point and spot lights. Every case must mesh,
+//! from 0 to very bright, single- and double-sided, point, spot and directional lights, a sky (uniform or overcast, or the
+//! default one a scene without light gets) and a ground. Every case must mesh,
 //! solve and render without a panic, with finite, non-negative light, a balanced energy ledger
 //! after every shot, no shot reflecting more than it shoots, and the solve stopping by its own
 //! test or its shot limit (`invariants.rs`).
 
 use crate::invariants::{check_scene, settings, Outcome};
 use glam::Vec3;
+use hemirad::color::Irradiance;
 use hemirad::color::{Radiance, Rgb};
-use hemirad::scene::{Material, PointLight, Scene, Spot};
+use hemirad::scene::{Material, PointLight, Scene, Sky, Spot, Sun};
+use hemirad::settings::{Settings, SkyChoice};
 use hemirad::solver::StopReason;
 use proptest::prelude::*;
 
@@ -108,11 +111,34 @@ fn light() -> impl Strategy<Value = PointLight> {
         })
 }
 
+fn sun() -> impl Strategy<Value = Sun> {
+    ((-1.0f64..1.0, -1.0f64..1.0, -1.0f64..1.0), prop_oneof![Just(0.0), 0.0f64..100.0, Just(1e9)]).prop_map(
+        |((x, y, z), e)| Sun {
+            node: hemirad::scene::Named { index: 0, name: None },
+            direction: glam::DVec3::new(x, y, z).try_normalize().unwrap_or(glam::DVec3::NEG_Y),
+            irradiance: Irradiance(Rgb::splat(e)),
+        },
+    )
+}
+
+fn sky() -> impl Strategy<Value = SkyChoice> {
+    let l = prop_oneof![Just(0.0), 0.0f64..10.0, Just(1e9)].prop_map(|l| Radiance(Rgb::splat(l)));
+    prop_oneof![
+        2 => Just(SkyChoice::Auto),
+        1 => Just(SkyChoice::None),
+        1 => l.clone().prop_map(|l| SkyChoice::Given(Sky::Uniform(l))),
+        1 => l.prop_map(|l| SkyChoice::Given(Sky::Overcast(l))),
+    ]
+}
+
 #[derive(Clone, Debug)]
 struct Soup {
     materials: Vec<Material>,
     surfaces: Vec<(Shape, usize, Twin)>,
     lights: Vec<PointLight>,
+    suns: Vec<Sun>,
+    sky: SkyChoice,
+    ground: Option<f64>,
 }
 
 fn soup() -> impl Strategy<Value = Soup> {
@@ -120,8 +146,18 @@ fn soup() -> impl Strategy<Value = Soup> {
         prop::collection::vec(material(), 1..4),
         prop::collection::vec((shape(), 0usize..4, twin()), 1..6),
         prop::collection::vec(light(), 0..2),
+        prop::collection::vec(sun(), 0..2),
+        sky(),
+        prop_oneof![3 => Just(None), 1 => (0.0f64..0.999).prop_map(Some)],
     )
-        .prop_map(|(materials, surfaces, lights)| Soup { materials, surfaces, lights })
+        .prop_map(|(materials, surfaces, lights, suns, sky, ground)| Soup {
+            materials,
+            surfaces,
+            lights,
+            suns,
+            sky,
+            ground,
+        })
 }
 
 fn build(soup: &Soup) -> Scene {
@@ -156,7 +192,13 @@ fn build(soup: &Soup) -> Scene {
         }
     }
     scene.lights.points = soup.lights.clone();
+    scene.lights.suns = soup.suns.clone();
     scene
+}
+
+/// The tiny job of [`settings`] with the soup's sky and ground.
+fn job(soup: &Soup) -> Settings {
+    Settings { sky: soup.sky, ground: soup.ground, ..settings() }
 }
 
 #[test]
@@ -173,7 +215,7 @@ fn triangle_soups_keep_every_invariant() {
     };
     let solved = std::cell::Cell::new(0usize);
     let result = runner.run(&soup(), |soup| {
-        match check_scene(build(&soup), &settings()) {
+        match check_scene(build(&soup), &job(&soup)) {
             Outcome::Solved(stop) => {
                 prop_assert!(matches!(stop, StopReason::Converged | StopReason::MaxShots), "{stop:?}");
                 solved.set(solved.get() + 1);

@@ -23,6 +23,11 @@ Only what hemirad itself models is converted:
   image LEFT. The two local frames differ by a 180-degree rotation about Y (x -> -x, z -> -z, a proper
   rotation, so nothing is mirrored): to_world = world(node) * diag(-1, 1, -1). Any scale in the
   camera's world transform is removed (columns normalised);
+* `KHR_lights_punctual` directional lights -> `directional` emitters, `irradiance` = colour x
+  intensity (hemirad takes glTF's lux as W m^-2 on a surface facing the light, so both are the same
+  number) travelling along the node's world -Z; point and spot lights are not converted;
+* `sky=L` (a float or an RGB triple; not part of glTF: hemirad's `--sky L`) -> a `constant`
+  emitter of radiance L over the whole sphere of directions;
 * film: `hdrfilm` with a `box` reconstruction filter (radius 0.5: every sample lands in exactly one
   pixel, so a pixel is the average over its square footprint, like hemirad's supersampling),
   pixel_format 'rgb', image row 0 = top of the image;
@@ -167,6 +172,8 @@ class CameraInfo:
 class GltfScene:
     primitives: list = field(default_factory=list)
     cameras: list = field(default_factory=list)
+    # (irradiance RGB, unit direction of travel) per directional light
+    suns: list = field(default_factory=list)
     skipped_primitives: int = 0
 
 
@@ -242,6 +249,14 @@ def load_gltf(path: str, scene_index: int | None = None) -> GltfScene:
                     faces=idx.astype(np.uint32), reflectance=refl, emission=emis, double_sided=ds,
                     material_name=mname))
 
+        light = node.get("extensions", {}).get("KHR_lights_punctual", {}).get("light")
+        if light is not None:
+            lt = doc["extensions"]["KHR_lights_punctual"]["lights"][light]
+            if lt.get("type") == "directional":
+                e = [c * float(lt.get("intensity", 1.0)) for c in lt.get("color", [1.0, 1.0, 1.0])]
+                d = -world[:3, 2]
+                out.suns.append((tuple(e), tuple((d / np.linalg.norm(d)).tolist())))
+
         if "camera" in node:
             cam = doc["cameras"][node["camera"]]
             if cam.get("type") == "perspective":
@@ -303,7 +318,7 @@ def make_mesh(prim: Primitive, black: bool = False):
 
 def scene_dict(path: str | None = None, width: int = 256, height: int = 256, spp: int = 256,
                max_depth: int = -1, black: bool = False, camera: int = 0, scene: GltfScene | None = None,
-               sampler: str = "independent") -> dict:
+               sampler: str = "independent", sky=None) -> dict:
     """Mitsuba scene dict for a glTF file (or an already parsed GltfScene).
 
     black=True sets every BSDF reflectance to 0 (emitters unchanged): the render then holds only the
@@ -336,6 +351,12 @@ def scene_dict(path: str | None = None, width: int = 256, height: int = 256, spp
     }
     for i, prim in enumerate(g.primitives):
         d[f"shape_{i:04d}"] = make_mesh(prim, black=black)
+    for i, (e, direction) in enumerate(g.suns):
+        d[f"sun_{i}"] = {"type": "directional", "direction": list(direction),
+                         "irradiance": {"type": "rgb", "value": list(e)}}
+    if sky is not None:
+        value = [float(sky)] * 3 if np.isscalar(sky) else [float(c) for c in sky]
+        d["sky"] = {"type": "constant", "radiance": {"type": "rgb", "value": value}}
     return d
 
 
@@ -348,6 +369,7 @@ def main(argv=None):
     ap.add_argument("--spp", type=int, default=64)
     ap.add_argument("--max-depth", type=int, default=-1)
     ap.add_argument("--black", action="store_true", help="all BSDF reflectances 0 (direct-light mask)")
+    ap.add_argument("--sky", type=float, default=None, help="uniform sky radiance (a constant emitter)")
     ap.add_argument("--render", metavar="OUT", help="render a preview to OUT (.exr: linear; .png: sRGB)")
     a = ap.parse_args(argv)
 
@@ -367,7 +389,7 @@ def main(argv=None):
         import mitsuba as mi
         mi.set_variant(a.variant)
         sc = mi.load_dict(scene_dict(scene=g, width=a.width, height=a.height, spp=a.spp,
-                                     max_depth=a.max_depth, black=a.black))
+                                     max_depth=a.max_depth, black=a.black, sky=a.sky))
         img = mi.render(sc, spp=a.spp)
         bmp = mi.Bitmap(img)
         if a.render.lower().endswith(".png"):

@@ -98,6 +98,8 @@ def main(argv=None):
     ap.add_argument("--out", default=None, help="reference EXR (default tests/pathtrace/reference/<scene>_<W>.exr)")
     ap.add_argument("--mask", default=None, help="mask EXR or .npy (default: <out>_mask.exr)")
     ap.add_argument("--no-mask", action="store_true")
+    ap.add_argument("--sky", type=float, default=None,
+                    help="uniform sky radiance L (hemirad's --sky L): a constant emitter over the whole sphere")
     ap.add_argument("--checkpoint-every", type=int, default=8, help="rewrite OUT every N passes (0 = never)")
     a = ap.parse_args(argv)
 
@@ -115,7 +117,7 @@ def main(argv=None):
     mask = None
     if not a.no_mask:
         ms = mi.load_dict(g2m.scene_dict(scene=g, width=a.width, height=a.height, spp=a.mask_spp,
-                                         max_depth=1, black=True))
+                                         max_depth=1, black=True, sky=a.sky))
         e, ne, o, no, mask_secs = render_passes(ms, a.mask_spp, min(a.pass_spp, a.mask_spp), 10_000_000 + a.seed,
                                                 "mask")
         mask = ((e + o) / (ne + no)).astype(np.float32)
@@ -127,7 +129,7 @@ def main(argv=None):
               f"wrote {mask_path} ({os.path.getsize(mask_path)} bytes)", flush=True)
 
     sc = mi.load_dict(g2m.scene_dict(scene=g, width=a.width, height=a.height, spp=a.pass_spp,
-                                     max_depth=a.max_depth))
+                                     max_depth=a.max_depth, sky=a.sky))
     ckpt = (a.checkpoint_every, lambda img: write_exr(out, img)) if a.checkpoint_every else None
     e, ne, o, no, secs = render_passes(sc, a.spp, a.pass_spp, a.seed, "ref", a.time_limit, ckpt)
     spp = (ne + no) * a.pass_spp
@@ -142,6 +144,7 @@ def main(argv=None):
         (" (unbounded, Russian roulette from depth 5)" if a.max_depth < 0 else ""),
         "render_seconds": round(secs, 1), "mask_seconds": round(mask_secs, 1) if mask_secs else None,
         "mask_spp": None if a.no_mask else a.mask_spp,
+        "sky": a.sky,
         "wall_seconds": round(time.perf_counter() - wall0, 1),
         "exr_bytes": size,
         "command": " ".join(sys.argv),
