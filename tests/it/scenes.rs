@@ -1,4 +1,4 @@
-//! Every real scene beside the project loads, solves and renders — or is refused with a reason.
+//! Every real scene beside the project loads, solves and renders lit — or is refused with a reason.
 
 use crate::common::{shared_scene_files, shared_scenes};
 use hemirad::cancel::CancelToken;
@@ -55,6 +55,13 @@ fn every_shared_scene_solves_and_renders() {
         }
         let img = p.render(&p.model, &b, None);
         assert!(img.pixels.iter().flatten().all(|c| c.is_finite()), "{}", f.display());
+        // Every scene is lit at the defaults: by its own light, or by the default sky (unless the
+        // time limit cut the first shot short).
+        if stop != hemirad::solver::StopReason::TimeLimit || solver.progress().shots > 0 {
+            assert!(e.emitted.sum() > 0.0, "{}: nothing lights it", f.display());
+            let lit = img.pixels.iter().any(|px| px[3] > 0.0 && px[..3].iter().any(|c| *c > 0.0));
+            assert!(lit, "{}: the picture is black", f.display());
+        }
         println!(
             "{}: {} elements, {} shots, {}{}",
             f.display(),

@@ -13,10 +13,15 @@ The scene the sun and sky are checked with against Mitsuba (README.md, "Outdoor:
 Pure json + numpy; the buffer is embedded. Run from the repository root:
 
     python3 tests/pathtrace/make_outdoor.py scenes/outdoor.gltf
+
+With `--area-light R,G,B` (W) the sun is replaced by a 2 m x 2 m emissive square 6 m above the
+ground, facing down, emitting that power (radiance = power / (pi x 4 m^2)): the same scene lit by one
+area light, for timing the sun and the sky against it (README.md, "Sun and sky").
 """
+import argparse
 import base64
 import json
-import sys
+import math
 
 import numpy as np
 
@@ -62,13 +67,18 @@ def block(x0, z0, sx, sy, sz):
     return pos, tri
 
 
-def main(out):
+def main(out, area_power=None):
     objects = [
         ("ground", quad([-5.0, 0.0, -5.0], [0.0, 0.0, 10.0], [10.0, 0.0, 0.0]), (0.5, 0.5, 0.5)),
         ("tall", block(-1.5, -1.0, 1.0, 2.0, 1.0), (0.7, 0.3, 0.2)),
         ("wide", block(0.8, 0.2, 1.5, 1.0, 1.5), (0.3, 0.5, 0.7)),
         ("cube", block(-0.6, 1.4, 0.8, 0.8, 0.8), (0.8, 0.8, 0.8)),
     ]
+    emission = {}
+    if area_power is not None:
+        # Facing down: u x v = -y.
+        objects.append(("light", quad([-1.0, 6.0, -1.0], [2.0, 0.0, 0.0], [0.0, 0.0, 2.0]), (0.0, 0.0, 0.0)))
+        emission["light"] = [p / (math.pi * 4.0) for p in area_power]
     blob = bytearray()
     doc = {
         "asset": {"version": "2.0", "generator": "tests/pathtrace/make_outdoor.py"},
@@ -94,15 +104,25 @@ def main(out):
                 acc["min"], acc["max"] = p.min(0).tolist(), p.max(0).tolist()
             doc["accessors"].append(acc)
         n = len(doc["accessors"])
-        doc["materials"].append({"name": name, "pbrMetallicRoughness": {
-            "baseColorFactor": [*color, 1.0], "metallicFactor": 0.0, "roughnessFactor": 1.0}})
+        material = {"name": name, "pbrMetallicRoughness": {
+            "baseColorFactor": [*color, 1.0], "metallicFactor": 0.0, "roughnessFactor": 1.0}}
+        if name in emission:
+            peak = max(emission[name])
+            material["emissiveFactor"] = [c / peak for c in emission[name]]
+            material["extensions"] = {"KHR_materials_emissive_strength": {"emissiveStrength": peak}}
+            doc["extensionsUsed"].append("KHR_materials_emissive_strength")
+        doc["materials"].append(material)
         doc["meshes"].append({"name": name, "primitives": [
             {"attributes": {"POSITION": n - 2}, "indices": n - 1, "material": len(doc["materials"]) - 1}]})
         doc["nodes"].append({"name": name, "mesh": len(doc["meshes"]) - 1})
     # The light travels along its node's -Z.
     d = np.array([0.45, -0.8, -0.4])
-    doc["nodes"].append({"name": "sun", "matrix": matrix(*frame(-d), [0.0, 6.0, 0.0]),
-                         "extensions": {"KHR_lights_punctual": {"light": 0}}})
+    if area_power is None:
+        doc["nodes"].append({"name": "sun", "matrix": matrix(*frame(-d), [0.0, 6.0, 0.0]),
+                             "extensions": {"KHR_lights_punctual": {"light": 0}}})
+    else:
+        del doc["extensions"]
+        doc["extensionsUsed"].remove("KHR_lights_punctual")
     eye, target = np.array([6.0, 4.5, 7.0]), np.array([0.0, 0.5, 0.0])
     doc["nodes"].append({"name": "camera", "camera": 0, "matrix": matrix(*frame(eye - target), eye)})
     doc["scenes"][0]["nodes"] = list(range(len(doc["nodes"])))
@@ -114,4 +134,8 @@ def main(out):
 
 
 if __name__ == "__main__":
-    main(sys.argv[1] if len(sys.argv) > 1 else "scenes/outdoor.gltf")
+    ap = argparse.ArgumentParser(description="writes the outdoor test scene")
+    ap.add_argument("out", nargs="?", default="scenes/outdoor.gltf")
+    ap.add_argument("--area-light", metavar="R,G,B", help="replace the sun by an area light of this power (W)")
+    a = ap.parse_args()
+    main(a.out, None if a.area_light is None else [float(x) for x in a.area_light.split(",")])
