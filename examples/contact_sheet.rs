@@ -64,7 +64,10 @@ struct Tile {
 
 fn render(name: &str, file: &Path, settings: &Settings) -> Tile {
     let start = Instant::now();
-    let fail = |why: String| Tile { name: name.to_owned(), rgb: None, row: format!("| {name} | — | — | — | — | {why} |") };
+    let fail =
+        |why: String| Tile {
+            name: name.to_owned(), rgb: None, row: format!("| {name} | — | — | — | — | {why} |")
+        };
     let scene = match load_file(file, &ImportLimits::default()) {
         Ok(s) => s,
         Err(e) => return fail(format!("not loaded: {e}")),
