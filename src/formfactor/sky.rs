@@ -7,7 +7,7 @@
 //! `H_j = L₀ G(n_j) Σ_k g(ω_k) V_j(ω_k) / Σ_k g(ω_k)`,
 //!
 //! `G(n) = ∫ g max(0, n·ω) dω` the closed form for the whole sky ([`crate::scene::Sky::open_factor`]),
-//! over [`SKY_RAYS`] cosine-distributed directions `ω_k` about `n_j` (a Fibonacci spiral, turned
+//! over [`sky_rays`] (at most [`SKY_RAYS`]) cosine-distributed directions `ω_k` about `n_j` (a Fibonacci spiral, turned
 //! about the normal by an angle of the element's own), each traced from one of the element's
 //! spread sample points: a ratio of the sky seen to the sky there is, so that an unoccluded
 //! element gets its closed form exactly (a plate under a uniform sky shows `B = ρπL₀`) and only
@@ -33,11 +33,22 @@ use glam::DVec3;
 use rayon::prelude::*;
 use std::sync::atomic::{AtomicBool, Ordering};
 
-/// Rays per element. The visible fraction of a partly occluded element is a quadrature over this
+/// Rays per element, at most. The visible fraction of a partly occluded element is a quadrature over this
 /// many directions, whose error falls about as `SKY_RAYS^(−3/4)` for an occluder with a straight
 /// edge (a low-discrepancy set); the measurements behind the number are in the README
 /// ("Sun and sky").
 pub const SKY_RAYS: usize = 256;
+
+/// Rays per shot, at most: beyond `SKY_RAY_BUDGET / SKY_RAYS` elements each gets fewer rays (down
+/// to [`MIN_SKY_RAYS`]), so the one sky shot of a mesh far over the default budget (a scan of
+/// millions of triangles, none split) stays within a few times the cost of the default mesh's.
+pub const SKY_RAY_BUDGET: usize = SKY_RAYS * 20_000;
+pub const MIN_SKY_RAYS: usize = 16;
+
+/// Rays per element for a mesh of `elements` elements.
+pub fn sky_rays(elements: usize) -> usize {
+    (SKY_RAY_BUDGET / elements.max(1)).clamp(MIN_SKY_RAYS, SKY_RAYS)
+}
 
 /// Sample points per element the rays start from, as strips along each edge (see
 /// [`super::spread_points`]); ray `k` starts from point `k mod SKY_ORIGINS`.
@@ -61,7 +72,7 @@ pub struct SkyRows {
 
 impl Default for SkyRows {
     fn default() -> Self {
-        SkyRows { directions: hemisphere_directions(SKY_RAYS), delivered: Power::ZERO }
+        SkyRows { directions: Vec::new(), delivered: Power::ZERO }
     }
 }
 
@@ -73,8 +84,18 @@ impl SkyRows {
 
     /// `∫ g max(0, n·ω) V dω` seen by every element (sr; the irradiance per unit of the sky's
     /// scale), or `Err` when interrupted. Buried elements see nothing.
-    pub fn sky_factors(&self, model: &Model, sky: &Sky, interrupted: Interrupt<'_>) -> Result<Vec<f64>, Interrupted> {
+    pub fn sky_factors(
+        &mut self,
+        model: &Model,
+        sky: &Sky,
+        interrupted: Interrupt<'_>,
+    ) -> Result<Vec<f64>, Interrupted> {
         let (mesh, accel) = (&model.mesh, &model.accel);
+        let rays = sky_rays(mesh.elements.len());
+        if self.directions.len() != rays {
+            self.directions = hemisphere_directions(rays);
+        }
+        let directions = &self.directions;
         let stop = AtomicBool::new(false);
         let factors = mesh
             .elements
@@ -93,7 +114,7 @@ impl SkyRows {
                 let (tx, ty) = (ux * cos + uy * sin, uy * cos - ux * sin);
                 let origins: Vec<DVec3> = spread_points(&mesh.polygon(e), SKY_STRIPS).collect();
                 let (mut seen, mut all) = (0.0, 0.0);
-                for (k, d) in self.directions.iter().enumerate() {
+                for (k, d) in directions.iter().enumerate() {
                     let dir = tx * d.x + ty * d.y + e.normal * d.z;
                     let g = sky.shape(dir);
                     if g <= 0.0 {
