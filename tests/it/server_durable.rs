@@ -373,7 +373,7 @@ fn job_validators_and_event_ids_never_repeat_across_a_crash() {
 /// A value other than its default for every job setting, as `name=value` (a flag without a
 /// value for the CLI's booleans). The test below refuses a setting missing from this list, so a
 /// new one is covered as soon as it is declared.
-const EVERY_SETTING: [(&str, &str); 19] = [
+const EVERY_SETTING: [(&str, &str); 21] = [
     ("width", "40"),
     ("height", "30"),
     ("elements", "3000"),
@@ -393,6 +393,8 @@ const EVERY_SETTING: [(&str, &str); 19] = [
     ("form_factors", "raycast"),
     ("weak_shot", "0.002"),
     ("strong_shot", "0.02"),
+    ("sky", "overcast:0.5"),
+    ("ground", "0.3"),
 ];
 
 #[test]
