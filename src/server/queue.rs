@@ -134,7 +134,8 @@ impl Feed {
     /// Reads one job again and passes it on; drops its channel when it is final, gone, or no
     /// longer followed.
     async fn refresh(&self, id: JobId) {
-        if !lock(&self.followed).get(&id).is_some_and(|tx| tx.receiver_count() > 0) {
+        let watched = lock(&self.followed).get(&id).is_some_and(|tx| tx.receiver_count() > 0);
+        if !watched {
             lock(&self.followed).remove(&id);
             return;
         }

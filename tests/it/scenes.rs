@@ -1,4 +1,4 @@
-//! Every real scene in `tests/scenes` loads, solves and renders.
+//! Every real scene in `tests/scenes` loads, solves and renders lit — or is refused with a reason.
 
 use crate::common::{scene_files, SCENE_FILES};
 use hemirad::cancel::CancelToken;
@@ -40,6 +40,13 @@ fn every_real_scene_solves_and_renders() {
         }
         let img = p.render(&p.model, &b, None);
         assert!(img.pixels.iter().flatten().all(|c| c.is_finite()), "{}", f.display());
+        // Every scene is lit at the defaults: by its own light, or by the default sky (unless the
+        // time limit cut the first shot short).
+        if stop != hemirad::solver::StopReason::TimeLimit || solver.progress().shots > 0 {
+            assert!(e.emitted.sum() > 0.0, "{}: nothing lights it", f.display());
+            let lit = img.pixels.iter().any(|px| px[3] > 0.0 && px[..3].iter().any(|c| *c > 0.0));
+            assert!(lit, "{}: the picture is black", f.display());
+        }
         println!(
             "{}: {} elements, {} shots, {}{}",
             f.display(),
