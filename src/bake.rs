@@ -202,7 +202,7 @@ pub fn bake(frame: &Frame<'_>) -> Result<Baked, OutputError> {
         }
     };
     let mut lights = Vec::new();
-    for l in &model.lights {
+    for l in &model.lights.points {
         let (light, node) = light(l, scale, lights.len());
         lights.push(light);
         nodes.push(node);

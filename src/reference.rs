@@ -747,7 +747,7 @@ pub fn solve_with(scene: &Scene, mesh: &Mesh, settings: &Settings) -> Reference 
     let lit: Vec<(Rgb, u64)> = (0..n)
         .into_par_iter()
         .map(|i| {
-            scene.lights.iter().fold((Rgb::ZERO, 0), |(h, r), light| {
+            scene.lights.points.iter().fold((Rgb::ZERO, 0), |(h, r), light| {
                 let (dh, dr) = light_irradiance(&occ, tolerance, light, &tris[i], occ.mask(i));
                 (h + dh, r + dr)
             })
@@ -1014,7 +1014,7 @@ mod tests {
     fn a_point_light_gives_the_solid_angle() {
         let mut s = plates(false);
         s.materials[0].emission = Radiance::default();
-        s.lights.push(PointLight {
+        s.lights.points.push(PointLight {
             node: crate::scene::Named { index: 0, name: None },
             position: Vec3::new(0.5, 0.5, 0.3),
             intensity: Rgb::ONE,

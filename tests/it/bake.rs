@@ -390,7 +390,7 @@ fn a_bake_carries_names_cameras_lights_and_textures_over() {
     assert_eq!(peak, 1.0);
 
     let again = load_slice(&glb, &NoExternal, "baked.glb", &ImportLimits::default()).unwrap();
-    assert_eq!((again.cameras.len(), again.lights.len()), (2, 2));
+    assert_eq!((again.cameras.len(), again.lights.points.len()), (2, 2));
     assert_eq!(again.stats.triangles, model.elements.len());
 }
 
