@@ -79,8 +79,7 @@ pub struct SolverSettings {
 }
 
 /// Default [`SolverSettings::weak_shot`]. Most shots of a solve carry little power (on the Cornell
-/// box, after the first few hundred shots almost every one carries under 0.1 % of the emitted
-/// power). A weak shot's aliasing is as large per pixel but weighted by its small power, and the
+/// box, after the first few hundred shots almost every one is under this fraction). A weak shot's aliasing is as large per pixel but weighted by its small power, and the
 /// per-shot random rotation turns it into noise that averages over the many such shots, so the
 /// image error does not change while the solve takes about three quarters of the time (README,
 /// "Benchmark").
@@ -523,6 +522,9 @@ impl<'m> Solver<'m> {
             // stands (see `settle_shooter`).
             let shooter = match self.stop_before_shot(cancel, &past_deadline) {
                 Some(StopReason::Converged) => match self.settle_shooter() {
+                    // Settling is shooting too: the shot limit and the deadline hold for it.
+                    Some(_) if self.settings.max_shots.is_some_and(|m| self.shots >= m) => return StopReason::MaxShots,
+                    Some(_) if past_deadline() => return StopReason::TimeLimit,
                     Some(p) => Shooter::Settle(p),
                     None => return StopReason::Converged,
                 },
@@ -566,8 +568,8 @@ impl<'m> Solver<'m> {
     ///
     /// Overshooting (Feda & Purgathofer 1992) hands out ω ΔΦ and leaves (1 − ω) ΔΦ on the shooter
     /// to be shot back later. Once the positive unshot power is below the threshold, that negative
-    /// remainder is light the receivers hold but should not: on two plates 1 m apart (emitter ρ =
-    /// 0, receiver ρ = 0.5) it left the receiver's mean radiosity 0.6 % high at the defaults. The
+    /// remainder is light the receivers hold but should not (on two plates 1 m apart it left the
+    /// receiver's mean radiosity measurably high at the defaults: `tests/it/accuracy.rs`). The
     /// ambient term cannot take it back, since it spreads a correction evenly where the excess sat
     /// exactly where the shooter's row put it. So the solve ends by shooting each such remainder
     /// back with ω = 1 (which cannot overshoot again): `Σ |ΔΦ|` only falls, since a shot of `−x`

@@ -184,29 +184,25 @@ pub struct MeshSettings {
     pub max_elements: usize,
     /// Elements per shooting patch (1: every element shoots; 4: patches twice the element size).
     pub elements_per_patch: usize,
-    /// Cut the input where surfaces meet before refining ([`contact`]). On the Cornell box
-    /// (`hemirad render --width 256 --height 256`, image error off the light against the
-    /// path-traced reference) at a budget of 16 000 it lowers the error from 2.07 %
-    /// (13 440 elements, seed 0; 2.10–2.16 % for seeds 1–3) to 1.91 % (14 266 elements; 1.91–1.94 %
-    /// for seeds 0–2); at `--elements 30000` from 1.59 % (29 952) to 1.46 % (29 528). The default
-    /// budget of 20 000 gives 16 882 elements and 1.78–1.81 % (seeds 0–2).
+    /// Cut the input where surfaces meet before refining ([`contact`]), so no element straddles
+    /// a contact line and light does not crawl under the blocks of the Cornell box (the README's
+    /// benchmark gives the error with and without).
     pub contacts: bool,
 }
 
 /// A group of elements that would shoot more than this fraction of the scene's emitted power
 /// shoots element by element instead. Such a shot carries the direct light that decides the
 /// picture, and one eye for the group turns its penumbrae into the hard shadows of a few point
-/// lights: on the Cornell box (`hemirad render --width 256 --height 256`, 16 882 elements, the
-/// light's 128 elements in 8 groups) grouping them raised the image error off the light against
-/// the path tracer from 1.50 % to 2.10 %. Weak emitters (two facing plates, 512 groups of the
-/// emitting plate) keep the grouping and its eightfold fewer shots. The solver renders shots above
+/// lights (on the Cornell box, grouping the light's elements visibly raised the image error
+/// against the path tracer). Weak emitters keep the grouping and its many fewer shots. The solver
+/// renders shots above
 /// the same fraction at twice the hemicube resolution
 /// ([`crate::solver::DEFAULT_STRONG_SHOT`]).
 pub const STRONG_EMITTER: f64 = 5e-3;
 
-/// Default elements per shooting patch: 16 (patch edges four times the element edges). On the
-/// Cornell box at 13 440 elements it takes 3 043 shots (2.4 s) to 1 % unshot where element shooting
-/// takes 43 097 (37 s), for 3.9 % instead of 2.8 % image error against a path tracer.
+/// Default elements per shooting patch: 16 (patch edges four times the element edges). Shooting
+/// from patches instead of elements takes an order of magnitude fewer shots to the same unshot
+/// fraction, for a modest loss of image error against a path tracer (the README's benchmark).
 pub const DEFAULT_ELEMENTS_PER_PATCH: usize = 16;
 
 impl MeshSettings {

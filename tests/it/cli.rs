@@ -78,7 +78,7 @@ fn bad_arguments_fail_with_a_message() {
     let cases: &[(&[&str], &str)] = &[
         (&["render", "--hemicube", "33"], "even"),
         (&["render", "--threshold", "2"], "threshold"),
-        (&["render", "-o", "out.jpg"], ".png, .exr or .json"),
+        (&["render", "-o", "out.jpg"], "unknown output format \"jpg\""),
         (&["render", "/nonexistent/scene.gltf"], "/nonexistent/scene.gltf"),
         (&["render", "--exposure", "bright"], "exposure"),
         (&["render", "--camera", "3"], "no camera 3"),

@@ -89,13 +89,13 @@ fn reflectance_of_one_is_clamped_with_a_warning() {
 }
 
 #[test]
-fn a_scene_without_light_is_black_with_a_warning() {
+fn a_scene_without_light_gets_the_default_sky_with_a_warning() {
     let scene = from_json(&gltf_json(&[quad_obj("floor", 0.0)], Some([0.5, 0.5, 3.0])));
     let (p, stop, pixels) = run(scene);
     assert_eq!(stop, StopReason::Converged);
-    assert!(p.warnings.iter().any(|w| w.contains("no surface emits")), "{:?}", p.warnings);
-    assert!(pixels.iter().all(|px| px[0] == 0.0 && px[1] == 0.0 && px[2] == 0.0));
-    assert!(pixels.iter().any(|px| px[3] > 0.0), "the floor is still drawn (coverage)");
+    assert!(p.warnings.iter().any(|w| w.contains("--sky") && w.contains("none")), "{:?}", p.warnings);
+    assert!(pixels.iter().any(|px| px[0] > 0.0), "the default sky lights the floor");
+    assert!(pixels.iter().any(|px| px[3] > 0.0), "the floor is drawn (coverage)");
 }
 
 #[test]

@@ -4,6 +4,7 @@
 
 use hemirad::cancel::CancelToken;
 use hemirad::color::Rgb;
+use hemirad::formfactor::FormFactors;
 use hemirad::metrics::{relative_l2, unlit_pixels};
 use hemirad::output::decode_exr;
 use hemirad::pipeline;
@@ -62,31 +63,42 @@ fn adaptive_meshing_matches_the_uniform_error_with_a_third_of_the_elements() {
     assert!(adaptive < uniform * 1.02, "adaptive {adaptive} against uniform {uniform}");
 }
 
-/// The progressive solver at its defaults against the independent reference solver
-/// (`hemirad::reference`: quadrature kernels, brute-force rays against the scene's own triangles,
-/// Gauss–Seidel) on the same mesh of the Cornell box: element radiosity, area-weighted relative RMS.
-/// Planted in the solver and seen to fail it: emission without the π of `B = πL` (68 %), every
-/// bounce scaled by 0.9 (2.4 %). Not caught: shadow rays of the hybrid's near field that always
-/// come out clear (0.315 %): the hybrid scales each row to the hemicube's total, and the box has
-/// few occluders within the near field of a patch.
+/// The progressive solver at its defaults, through each row source, against the independent
+/// reference solver (`hemirad::reference`: quadrature kernels, brute-force rays against the scene's
+/// own triangles, Gauss–Seidel) on the same mesh of the Cornell box: element radiosity,
+/// area-weighted relative RMS. Planted in the solver and seen to fail it: emission without the π
+/// of `B = πL` (68 %), every bounce scaled by 0.9 (2.4 %). Not caught: shadow rays of the hybrid's
+/// near field that always come out clear (0.315 %): the hybrid scales each row to the hemicube's
+/// total, and the box has few occluders within the near field of a patch.
 #[test]
 fn the_progressive_solver_matches_the_reference_solver() {
     let scene = load_slice(hemirad::DEFAULT_SCENE, &NoExternal, "cornell.gltf", &ImportLimits::default()).unwrap();
-    let settings = Settings { elements: 2000, ..Settings::default() };
-    let prepared = pipeline::prepare(scene.clone(), &settings, &Caps::default(), 0.0, &CancelToken::new()).unwrap();
-    let solved = pipeline::solve(&prepared, &CancelToken::new(), &mut Quiet);
-    let mesh = &solved.model.mesh;
-    let b: Vec<Rgb> = solved.display.iter().map(|v| v.0).collect();
-    let reference = hemirad::reference::solve(&scene, mesh);
-    let error = element_error(mesh, &b, &reference.radiosity);
-    println!(
-        "Cornell box, {} elements: element error {:.3} % against the reference ({:.1} s, {} rays)",
-        mesh.elements.len(),
-        100.0 * error,
-        reference.seconds,
-        reference.rays
-    );
-    // Measured 0.309 % (`cargo test --test it progressive_solver_matches -- --nocapture`); the
-    // reference's own error here is about 0.02 % (`reference::tests::the_reference_solver_converges`).
-    assert!(error < 0.007, "element error {error}");
+    let mut reference = None;
+    for mode in [FormFactors::Hybrid, FormFactors::Hemicube, FormFactors::Raycast] {
+        let settings = Settings { elements: 2000, form_factors: mode, ..Settings::default() };
+        let prepared = pipeline::prepare(scene.clone(), &settings, &Caps::default(), 0.0, &CancelToken::new()).unwrap();
+        let solved = pipeline::solve(&prepared, &CancelToken::new(), &mut Quiet);
+        let mesh = &solved.model.mesh;
+        let b: Vec<Rgb> = solved.display.iter().map(|v| v.0).collect();
+        // Meshing does not depend on the row source: one reference serves every mode.
+        let reference = reference.get_or_insert_with(|| hemirad::reference::solve(&scene, mesh));
+        assert_eq!(reference.radiosity.len(), mesh.elements.len(), "{mode:?}");
+        let error = element_error(mesh, &b, &reference.radiosity);
+        println!(
+            "Cornell box, {} elements, {mode:?}: element error {:.3} % against the reference ({:.1} s, {} rays)",
+            mesh.elements.len(),
+            100.0 * error,
+            reference.seconds,
+            reference.rays
+        );
+        // Measured: hybrid 0.27 %, hemicube 1.00 %, raycast 0.35 % (`cargo test --test it
+        // progressive_solver_matches -- --nocapture`); the reference's own error here is about
+        // 0.1 % (`reference::tests::the_reference_solver_converges`).
+        let bound = match mode {
+            FormFactors::Hybrid => 0.007,
+            FormFactors::Hemicube => 0.022,
+            FormFactors::Raycast => 0.009,
+        };
+        assert!(error < bound, "{mode:?}: element error {error}");
+    }
 }

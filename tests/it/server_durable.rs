@@ -274,6 +274,9 @@ fn a_format_1_data_dir_is_migrated_with_its_jobs_results_and_keys() {
     let (mut job, mut old_job) = (a.json(), served["job"].clone());
     // The job now shows every setting in force; the ones format 1 kept have the values it had.
     let (settings, old_settings) = (job["settings"].take(), old_job["settings"].take());
+    // Formats added since (the baked glTF) are offered for old jobs too, made from the kept scene.
+    let glb = job["links"].as_object_mut().unwrap().remove("scene_glb");
+    assert_eq!(glb.as_ref().and_then(Value::as_str), Some(format!("/v1/jobs/{done}/scene.glb").as_str()));
     assert_eq!(job, old_job);
     for (name, value) in old_settings.as_object().unwrap() {
         assert_eq!(&settings[name], value, "setting {name}");
