@@ -277,10 +277,10 @@ fn check(plan: &Plan, queue: u64, workers: u64, o: &Outcome) {
         ms(percentile(&mut snapshot, 1.0))
     );
     eprintln!(
-        "  most jobs queued {} (queue {queue}), active {} (queue + workers {}), server peak RSS {:.1} MiB",
+        "  most jobs queued {} (queue {queue}), active {} (queue + 2 × workers {}), server peak RSS {:.1} MiB",
         o.max_queued,
         o.max_active,
-        queue + workers,
+        queue + 2 * workers,
         o.peak_rss_mib
     );
     assert!(failures.is_empty(), "{failures:?}");
@@ -292,7 +292,10 @@ fn check(plan: &Plan, queue: u64, workers: u64, o: &Outcome) {
         };
         assert!(ok, "{n} × {code} from {route}");
     }
-    assert!(o.max_queued <= queue && o.max_active <= queue + workers, "the queue overflowed");
+    // A worker takes its next job while the last one's results are written, and the store shows
+    // that one running until they are: each worker may hold two running jobs, not more queued.
+    assert!(o.max_queued <= queue, "the queue overflowed");
+    assert!(o.max_active <= queue + 2 * workers, "more jobs running than the workers can hold");
     assert!(!status.is_empty() && !snapshot.is_empty(), "nothing was measured under saturation");
 }
 
