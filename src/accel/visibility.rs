@@ -6,6 +6,7 @@
 
 use crate::mesh::Mesh;
 use glam::{DVec3, Vec3A};
+use obvhs::aabb::Aabb;
 use obvhs::bvh2::builder::build_bvh2_from_tris;
 use obvhs::bvh2::Bvh2;
 use obvhs::ray::{Ray, RayHit};
@@ -16,6 +17,19 @@ use std::time::Duration;
 /// Endpoints are moved off their surfaces by this fraction of the scene size, and the segment is
 /// shortened by as much at both ends, so a ray does not hit the triangles it starts or ends on.
 const SURFACE_OFFSET: f64 = 1e-6;
+
+/// Grows every box of `bvh` by `pad` on each side. A plane's faces have flat boxes (zero
+/// thickness across it), which the slab test meets in a single distance, so a ray through the
+/// edge between two boxes can miss both to f32 rounding; the faces themselves are then tested
+/// exactly ([`Watertight`]), so a slightly larger box only costs a few more tests. `pad` is
+/// far above the rounding of a slab distance (~1e-7 of the scene's size).
+fn pad_boxes(bvh: &mut Bvh2, pad: f32) {
+    let pad = Vec3A::splat(pad);
+    for node in &mut bvh.nodes {
+        let b = *node.aabb();
+        node.set_aabb(Aabb { min: b.min - pad, max: b.max + pad });
+    }
+}
 
 /// Segment visibility queries against every face of a mesh.
 pub struct Visibility {
@@ -36,13 +50,17 @@ impl Visibility {
         let local = |i: u32| Vec3A::from((mesh.positions[i as usize] - origin).as_vec3());
         let tris: Vec<Triangle> =
             mesh.faces.iter().map(|f| Triangle { v0: local(f.v[0]), v1: local(f.v[1]), v2: local(f.v[2]) }).collect();
-        let bvh = build_bvh2_from_tris(&tris, BvhBuildParams::medium_build(), &mut Duration::default());
+        let mut bvh = build_bvh2_from_tris(&tris, BvhBuildParams::medium_build(), &mut Duration::default());
+        let offset = SURFACE_OFFSET * mesh.extent.max(1e-9);
+        pad_boxes(&mut bvh, offset as f32);
         let ordered = bvh.primitive_indices.iter().map(|&i| tris[i as usize]).collect();
-        Visibility { bvh, tris: ordered, origin, offset: SURFACE_OFFSET * mesh.extent.max(1e-9) }
+        Visibility { bvh, tris: ordered, origin, offset }
     }
 
     /// Whether nothing blocks the segment between `a` (on a surface with unit normal `na`) and `b`
     /// (on a surface with normal `nb`); each endpoint is lifted off its surface along its normal.
+    /// Faces are tested watertight, as in [`Visibility::escapes`]: between the centroids of
+    /// axis-aligned meshes the segments often pass exactly through the edges of a face in between.
     pub fn clear(&self, a: DVec3, na: DVec3, b: DVec3, nb: DVec3) -> bool {
         let a = a + na * self.offset - self.origin;
         let b = b + nb * self.offset - self.origin;
@@ -55,7 +73,8 @@ impl Visibility {
         }
         let dir = (d / len).as_vec3();
         let ray = Ray::new(Vec3A::from(a.as_vec3()), Vec3A::from(dir), self.offset as f32, (len - self.offset) as f32);
-        self.bvh.ray_traverse_miss(ray, |r, id| self.tris[id].intersect(r))
+        let test = Watertight::new(a.as_vec3().as_dvec3(), dir.as_dvec3());
+        self.bvh.ray_traverse_miss(ray, |r, id| test.intersect(&self.tris[id], r))
     }
 
     /// Whether the ray from `a` (lifted off its surface along `na`) in unit direction `dir` leaves
@@ -77,9 +96,10 @@ impl Visibility {
     pub fn first_hit(&self, a: DVec3, na: DVec3, dir: DVec3) -> Option<(usize, f64)> {
         let a = a + na * self.offset - self.origin;
         let ray = Ray::new(Vec3A::from(a.as_vec3()), Vec3A::from(dir.as_vec3()), self.offset as f32, f32::INFINITY);
+        let test = Watertight::new(a.as_vec3().as_dvec3(), dir.as_vec3().as_dvec3());
         let mut hit = RayHit::none();
         self.bvh
-            .ray_traverse(ray, &mut hit, |r, id| self.tris[id].intersect(r))
+            .ray_traverse(ray, &mut hit, |r, id| test.intersect(&self.tris[id], r))
             .then(|| (self.bvh.primitive_indices[hit.primitive_id as usize] as usize, f64::from(hit.t)))
     }
 }
@@ -231,12 +251,59 @@ mod tests {
         let mesh = Mesh::build(&s, &MeshSettings::new(50));
         let v = Visibility::new(&mesh);
         let n = DVec3::Z;
-        // (Points chosen off the mesh's edges and vertices: the ray-triangle test is not watertight on
-        // an edge, which sampled visibility never relies on.)
         assert!(!v.clear(DVec3::new(-1.0, 0.437, 0.611), n, DVec3::new(1.0, 0.437, 0.611), n));
         assert!(!v.clear(DVec3::new(-1.0, 0.1, 0.3), n, DVec3::new(1.0, 0.8, 0.7), n));
         assert!(v.clear(DVec3::new(-1.0, 1.5, 0.5), n, DVec3::new(1.0, 1.5, 0.5), n));
         // Points on the wall itself see each other along it (the wall does not block its own plane).
         assert!(v.clear(DVec3::new(0.0, 0.2, 0.2), DVec3::X, DVec3::new(1.0, 0.8, 0.8), DVec3::Z));
+    }
+
+    /// Segments through the wall's edges and vertices, straight and slanted, are blocked. With
+    /// either the BVH crate's Möller–Trumbore face test or unpadded flat boxes, hundreds of them
+    /// slip through where two faces or two boxes meet, which let light past a baffle in the
+    /// ray-cast rows (`tests/it/modes.rs`).
+    #[test]
+    fn a_wall_blocks_through_its_edges_and_vertices() {
+        let mut s = Scene::new();
+        let m = s.add_material(Material {
+            source: None,
+            reflectance: Rgb::splat(0.5),
+            emission: Radiance::default(),
+            double_sided: false,
+            textures: Default::default(),
+        });
+        let p = vec![
+            Vec3::new(0.0, 0.0, 0.0),
+            Vec3::new(0.0, 1.0, 0.0),
+            Vec3::new(0.0, 1.0, 1.0),
+            Vec3::new(0.0, 0.0, 1.0),
+        ];
+        s.add_surface("wall", m, p, vec![[0, 1, 2], [0, 2, 3]]).unwrap();
+        let mesh = Mesh::build(&s, &MeshSettings::new(200));
+        let v = Visibility::new(&mesh);
+        let mut leaks = Vec::new();
+        for f in &mesh.faces {
+            let corners = f.v.map(|i| mesh.positions[i as usize]);
+            let points = corners.iter().copied().chain((0..3).map(|k| (corners[k] + corners[(k + 1) % 3]) / 2.0));
+            for q in points.filter(|q| q.y > 1e-9 && q.y < 1.0 - 1e-9 && q.z > 1e-9 && q.z < 1.0 - 1e-9) {
+                for slant in [DVec3::ZERO, DVec3::new(0.0, 0.25, 0.5), DVec3::new(0.0, -0.5, 0.125)] {
+                    let (a, b) = (q - DVec3::X + slant, q + DVec3::X - slant);
+                    // Each end lifted away from the wall, along a straight segment's own line.
+                    let dir = (b - a).normalize();
+                    if v.clear(a, -DVec3::X, b, DVec3::X) || v.escapes(a, -DVec3::X, dir) {
+                        leaks.push((q, slant));
+                    }
+                    if v.first_hit(a, -DVec3::X, dir).is_none() {
+                        leaks.push((q, slant));
+                    }
+                }
+            }
+        }
+        assert!(
+            leaks.is_empty(),
+            "{} segments through the wall's edges pass: {:?}",
+            leaks.len(),
+            &leaks[..leaks.len().min(4)]
+        );
     }
 }

@@ -7,8 +7,9 @@ use crate::invariants::Ledger;
 use glam::DVec3;
 use hemirad::analytic::perpendicular_rectangles;
 use hemirad::cancel::CancelToken;
-use hemirad::formfactor::FormFactors;
+use hemirad::formfactor::{FormFactors, NEAR_FIELD};
 use hemirad::mesh::MeshSettings;
+use hemirad::mesh::PatchId;
 use hemirad::model::Model;
 use hemirad::scene::Scene;
 use hemirad::solver::{Solver, SolverSettings, StopReason};
@@ -93,9 +94,10 @@ fn the_cornell_box_in_every_mode_keeps_its_ledger_and_no_negative_light() {
 /// one to the other. Each half of the emitter (radiance 1, ρ = 0) then sees only the facing half
 /// of the receiver (ρ = 0.5): the receiver's mean radiosity is `ρ π F` with `F` the factor
 /// between directly opposed ½ × 1 rectangles (Howell C-11). Without the baffle's shadow it would
-/// be `ρ π F(1 × 1)`, 24 % more. (Known gap: with the near field's shadow rays planted always
-/// clear this still passes — the receivers across the baffle fall outside the shooters' near
-/// field or the hemicube's total rules the row — so near-field visibility needs a sharper test.)
+/// be `ρ π F(1 × 1)`, 24 % more. The mean hides the near field: at this height the receivers
+/// across the baffle lie beyond two patch sizes of every shooter, so the hemicube (or the far
+/// ray) decides their shadow; [`a_baffle_shadows_receivers_inside_the_near_field`] is the test
+/// of the near field's own shadow rays.
 #[test]
 fn a_baffle_inside_the_near_field_casts_its_shadow() {
     let h = 0.25;
@@ -123,5 +125,58 @@ fn a_baffle_inside_the_near_field_casts_its_shadow() {
         // Measured: hemicube +0.20 %, hybrid +0.17 %, raycast +0.42 %.
         let bound = if mode == FormFactors::Raycast { 0.01 } else { 0.005 };
         assert!(rel.abs() < bound, "{mode:?}: {got} vs {exact}");
+    }
+}
+
+/// Light on one side of a black baffle only, with the receiver 5 cm above: every
+/// receiver element beyond the baffle is in full shadow (nothing but the baffle and the black
+/// light plane faces it), so its radiosity must be zero. The gap is small next to the shooters'
+/// patches, so the receivers just beyond the baffle lie inside the near field and get their
+/// factor from the exact kernel: only its shadow rays put them in the dark. Planted, "the near
+/// field's shadow rays are always clear" lights them to about the lit side's level.
+#[test]
+fn a_baffle_shadows_receivers_inside_the_near_field() {
+    let h = 0.05;
+    let mut s = Scene::new();
+    let light = s.add_material(material(0.0, 1.0));
+    let grey = s.add_material(material(0.5, 0.0));
+    let black = s.add_material(material(0.0, 0.0));
+    add_quad(&mut s, "light", light, DVec3::ZERO, DVec3::X * 0.5, DVec3::Y);
+    add_quad(&mut s, "receiver", grey, DVec3::new(0.0, 0.0, h), DVec3::Y, DVec3::X);
+    add_quad(&mut s, "baffle", black, DVec3::new(0.5, 0.0, 0.0), DVec3::Y, DVec3::new(0.0, 0.0, h));
+    let model = Model::of(&s, &MeshSettings::new(1024));
+    let mesh = &model.mesh;
+    let beyond: Vec<usize> = (0..mesh.elements.len())
+        .filter(|&j| mesh.elements[j].surface == 1 && mesh.elements[j].centroid.x > 0.5)
+        .collect();
+    // The test means something only if some of the dark receivers are in a shooter's near field.
+    let near = beyond
+        .iter()
+        .filter(|&&j| {
+            let e = &mesh.elements[j];
+            let emitters = (0..mesh.patches.len() as u32)
+                .map(PatchId)
+                .filter(|&p| mesh.patch_members(p).first().is_some_and(|&m| mesh.elements[m as usize].surface == 0));
+            emitters
+                .map(|p| &mesh.patches[p.index()])
+                .any(|p| (e.centroid - p.centroid).length() <= NEAR_FIELD * p.area.sqrt().max(e.area.sqrt()))
+        })
+        .count();
+    assert!(near * 10 >= beyond.len(), "only {near} of {} shadowed receivers are in a near field", beyond.len());
+    for mode in MODES {
+        let settings = SolverSettings { threshold: 1e-6, form_factors: mode, ..SolverSettings::default() };
+        let (b, lowest, stop) = solve_checked(&model, settings);
+        assert_eq!(stop, StopReason::Converged, "{mode:?}");
+        assert!(lowest >= 0.0, "{mode:?}: an element ends with radiosity {lowest}");
+        let lit = surface_mean(mesh, &b, 1).r * 2.0;
+        let brightest = beyond.iter().map(|&j| b[j].0.r).fold(0.0, f64::max);
+        println!(
+            "half-lit plates, {mode:?}: {near} of {} shadowed receivers in a near field, brightest {brightest:e} \
+             (lit half mean {lit:.4})",
+            beyond.len()
+        );
+        // The hemicube leaks a little where the baffle meets the receiver (a pixel's ray past the
+        // contact line): about 1e-5 of the lit side. Through the baffle, the leak is of its order.
+        assert!(brightest <= 1e-4 * lit, "{mode:?}: a receiver behind the baffle has radiosity {brightest}");
     }
 }
