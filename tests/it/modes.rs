@@ -122,9 +122,8 @@ fn a_baffle_inside_the_near_field_casts_its_shadow() {
             "baffle between plates {h} m apart, {mode:?}: B = {got:.6}, exact {exact:.6} ({:+.3} %; unshadowed {open:.6})",
             rel * 100.0
         );
-        // Measured: hemicube +0.20 %, hybrid +0.17 %, raycast +0.42 %.
-        let bound = if mode == FormFactors::Raycast { 0.01 } else { 0.005 };
-        assert!(rel.abs() < bound, "{mode:?}: {got} vs {exact}");
+        // Measured: hemicube +0.20 %, hybrid +0.17 %, raycast +0.20 %.
+        assert!(rel.abs() < 0.005, "{mode:?}: {got} vs {exact}");
     }
 }
 
