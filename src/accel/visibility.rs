@@ -21,7 +21,8 @@ const SURFACE_OFFSET: f64 = 1e-6;
 /// Grows every box of `bvh` by `pad` on each side. A plane's faces have flat boxes (zero
 /// thickness across it), which the slab test meets in a single distance, so a ray through the
 /// edge between two boxes can miss both to f32 rounding; the faces themselves are then tested
-/// exactly ([`Watertight`]), so a slightly larger box only costs a few more tests. `pad` is
+/// by [`hit_distance`], which is closed at their edges, so a slightly larger box only costs a few
+/// more tests. `pad` is
 /// far above the rounding of a slab distance (~1e-7 of the scene's size).
 fn pad_boxes(bvh: &mut Bvh2, pad: f32) {
     let pad = Vec3A::splat(pad);
@@ -59,8 +60,8 @@ impl Visibility {
 
     /// Whether nothing blocks the segment between `a` (on a surface with unit normal `na`) and `b`
     /// (on a surface with normal `nb`); each endpoint is lifted off its surface along its normal.
-    /// Faces are tested watertight, as in [`Visibility::escapes`]: between the centroids of
-    /// axis-aligned meshes the segments often pass exactly through the edges of a face in between.
+    /// Faces are tested by [`hit_distance`], which no segment slips through at an edge: between the
+    /// centroids of axis-aligned meshes they often pass exactly through the edges of a face between.
     pub fn clear(&self, a: DVec3, na: DVec3, b: DVec3, nb: DVec3) -> bool {
         let a = a + na * self.offset - self.origin;
         let b = b + nb * self.offset - self.origin;
@@ -73,22 +74,17 @@ impl Visibility {
         }
         let dir = (d / len).as_vec3();
         let ray = Ray::new(Vec3A::from(a.as_vec3()), Vec3A::from(dir), self.offset as f32, (len - self.offset) as f32);
-        let test = Watertight::new(a.as_vec3().as_dvec3(), dir.as_dvec3());
-        self.bvh.ray_traverse_miss(ray, |r, id| test.intersect(&self.tris[id], r))
+        self.bvh.ray_traverse_miss(ray, |r, id| hit_distance(&self.tris[id], r))
     }
 
     /// Whether the ray from `a` (lifted off its surface along `na`) in unit direction `dir` leaves
     /// the scene without meeting a face: a shadow ray towards the sun or the sky.
-    ///
-    /// Faces are tested watertight ([`Watertight`]), not with the BVH crate's Möller–Trumbore
-    /// test: a sun straight above an axis-aligned mesh sends its rays exactly through the edges
-    /// of the faces above, where Möller–Trumbore can miss both faces sharing the edge and let light
-    /// through a closed surface.
+    /// A sun straight above an axis-aligned mesh sends its rays exactly through the edges of the
+    /// faces above: [`hit_distance`] lets none through a closed surface.
     pub fn escapes(&self, a: DVec3, na: DVec3, dir: DVec3) -> bool {
         let a = a + na * self.offset - self.origin;
         let ray = Ray::new(Vec3A::from(a.as_vec3()), Vec3A::from(dir.as_vec3()), self.offset as f32, f32::INFINITY);
-        let test = Watertight::new(a.as_vec3().as_dvec3(), dir.as_vec3().as_dvec3());
-        self.bvh.ray_traverse_miss(ray, |r, id| test.intersect(&self.tris[id], r))
+        self.bvh.ray_traverse_miss(ray, |r, id| hit_distance(&self.tris[id], r))
     }
 
     /// The first face hit by the ray from `a` (lifted off its surface along `na`) in unit direction
@@ -96,69 +92,45 @@ impl Visibility {
     pub fn first_hit(&self, a: DVec3, na: DVec3, dir: DVec3) -> Option<(usize, f64)> {
         let a = a + na * self.offset - self.origin;
         let ray = Ray::new(Vec3A::from(a.as_vec3()), Vec3A::from(dir.as_vec3()), self.offset as f32, f32::INFINITY);
-        let test = Watertight::new(a.as_vec3().as_dvec3(), dir.as_vec3().as_dvec3());
         let mut hit = RayHit::none();
         self.bvh
-            .ray_traverse(ray, &mut hit, |r, id| test.intersect(&self.tris[id], r))
+            .ray_traverse(ray, &mut hit, |r, id| hit_distance(&self.tris[id], r))
             .then(|| (self.bvh.primitive_indices[hit.primitive_id as usize] as usize, f64::from(hit.t)))
     }
 }
 
-/// Watertight ray/triangle intersection (Woop, Benthin & Wald 2013, "Watertight ray/triangle
-/// intersection", JCGT 2(1)): the triangle is sheared into the ray's frame (the ray along +z), and
-/// its three 2D edge functions are evaluated at the origin. Each edge function depends only on the
-/// edge's two vertices and flips sign exactly when the edge is reversed, so a ray through an edge
-/// shared by two faces is never outside both; a zero counts as inside. In f64 from f32 vertices,
-/// so no fallback for ties is needed.
-struct Watertight {
-    origin: DVec3,
-    /// The axis the ray is most along, and the two others (swapped to keep the frame's winding).
-    k: [usize; 3],
-    shear: DVec3,
-}
+/// How far outside a face (in barycentric coordinates, so relative to the face's size) a ray may
+/// pass and still hit it: far above the f32 rounding of the coordinates (~1e-7 of a face's size
+/// at any sensible incidence) and far below anything a picture or a form factor can show.
+const EDGE_TOLERANCE: f32 = 1e-5;
 
-impl Watertight {
-    fn new(origin: DVec3, dir: DVec3) -> Self {
-        let a = dir.abs();
-        let kz = if a.x >= a.y && a.x >= a.z {
-            0
-        } else if a.y >= a.z {
-            1
-        } else {
-            2
-        };
-        let (mut kx, mut ky) = ((kz + 1) % 3, (kz + 2) % 3);
-        if dir[kz] < 0.0 {
-            std::mem::swap(&mut kx, &mut ky);
-        }
-        let shear = DVec3::new(dir[kx] / dir[kz], dir[ky] / dir[kz], 1.0 / dir[kz]);
-        Watertight { origin, k: [kx, ky, kz], shear }
+/// The distance along `ray` to face `tri` within `[tmin, tmax]`, or infinity (Möller & Trumbore
+/// 1997, "Fast, minimum storage ray-triangle intersection", JGT 2(1)), with the face grown by
+/// [`EDGE_TOLERANCE`]. The BVH crate's own test is exact to the sign bit, so a ray through the edge
+/// shared by two faces can miss both (a barycentric coordinate of −0.0 counts as outside): light
+/// then leaks through closed surfaces and baffles. Grown faces overlap at their shared edges
+/// instead, which costs a shadow ray nothing it could see.
+fn hit_distance(tri: &Triangle, ray: &Ray) -> f32 {
+    let e1 = tri.v1 - tri.v0;
+    let e2 = tri.v2 - tri.v0;
+    let p = ray.direction.cross(e2);
+    let det = e1.dot(p);
+    if det == 0.0 || !det.is_finite() {
+        return f32::INFINITY;
     }
-
-    /// The hit distance within the ray's `[tmin, tmax]`, or infinity.
-    fn intersect(&self, tri: &Triangle, ray: &Ray) -> f32 {
-        let [kx, ky, kz] = self.k;
-        let sheared = |v: Vec3A| {
-            let p = DVec3::from(v.to_array().map(f64::from)) - self.origin;
-            (p[kx] - self.shear.x * p[kz], p[ky] - self.shear.y * p[kz], self.shear.z * p[kz])
-        };
-        let (a, b, c) = (sheared(tri.v0), sheared(tri.v1), sheared(tri.v2));
-        let u = c.0 * b.1 - c.1 * b.0;
-        let v = a.0 * c.1 - a.1 * c.0;
-        let w = b.0 * a.1 - b.1 * a.0;
-        if (u < 0.0 || v < 0.0 || w < 0.0) && (u > 0.0 || v > 0.0 || w > 0.0) {
-            return f32::INFINITY;
-        }
-        let det = u + v + w;
-        if det == 0.0 {
-            return f32::INFINITY;
-        }
-        let t = ((u * a.2 + v * b.2 + w * c.2) / det) as f32;
-        if t >= ray.tmin && t <= ray.tmax {
-            t
-        } else {
-            f32::INFINITY
-        }
+    let inv = 1.0 / det;
+    let s = ray.origin - tri.v0;
+    let u = s.dot(p) * inv;
+    let q = s.cross(e1);
+    let v = ray.direction.dot(q) * inv;
+    if u < -EDGE_TOLERANCE || v < -EDGE_TOLERANCE || u + v > 1.0 + EDGE_TOLERANCE {
+        return f32::INFINITY;
+    }
+    let t = e2.dot(q) * inv;
+    if t >= ray.tmin && t <= ray.tmax {
+        t
+    } else {
+        f32::INFINITY
     }
 }
 
