@@ -5,7 +5,9 @@
 //! amount of work between two polls), and stops at the first poll after it fires. The latency that
 //! follows from those two is measured, not asserted (timings depend on the machine):
 //! `cargo test --release --test it cancel -- --ignored --nocapture` cancels a job of 200 000
-//! elements in each phase and prints how long each took to stop.
+//! elements in each phase (and the import and meshing of a million-triangle file) and prints how
+//! long each took to stop. The longest stretch without a poll is the BVH build of the acceleration
+//! stage, inside the crate that builds it.
 
 use hemirad::cancel::{CancelToken, Interrupted};
 use hemirad::mesh::MeshSettings;
@@ -121,7 +123,27 @@ fn cancel_latency_at_200000_elements() {
         let at = fired.lock().unwrap().unwrap_or(stopped);
         (out, stopped.saturating_duration_since(at).as_secs_f64())
     }
+    // Import: the 98 spheres of about a million triangles in all, from a binary glTF.
+    let spheres =
+        crate::common::scenes_dir().join("MetalRoughSpheresNoTextures/glTF-Binary/MetalRoughSpheresNoTextures.glb");
+    let bytes = std::fs::read(&spheres).unwrap();
+    let limits = ImportLimits::default();
+    let started = Instant::now();
+    let big = load_slice(&bytes, &NoExternal, "spheres.glb", &limits).unwrap();
+    println!("import of {} triangles: {:.3} s uncancelled", big.stats.triangles, started.elapsed().as_secs_f64());
+    for delay_ms in [20, 100, 300] {
+        let (r, s) = time_cancel(Duration::from_millis(delay_ms), |c| {
+            load_slice_until(&bytes, &NoExternal, "spheres.glb", &limits, &|| c.is_cancelled()).map(|_| ())
+        });
+        println!("import, cancelled after {delay_ms} ms: {r:?}, stopped {s:.3} s later");
+    }
     let mesh = MeshSettings::new(200_000);
+    for delay_ms in [200, 800, 1500] {
+        let (r, s) = time_cancel(Duration::from_millis(delay_ms), |c| {
+            Model::build(&big, &mesh, &|| c.is_cancelled()).map(|m| m.mesh.elements.len())
+        });
+        println!("meshing the spheres, cancelled after {delay_ms} ms: {r:?}, stopped {s:.3} s later");
+    }
     for delay_ms in [100, 400, 800, 1500, 3000, 5000] {
         let (r, s) = time_cancel(Duration::from_millis(delay_ms), |c| {
             Model::build(&scene, &mesh, &|| c.is_cancelled()).map(|m| m.mesh.elements.len())
