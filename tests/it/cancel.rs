@@ -6,8 +6,7 @@
 //! follows from those two is measured, not asserted (timings depend on the machine):
 //! `cargo test --release --test it cancel -- --ignored --nocapture` cancels a job of 200 000
 //! elements in each phase (and the import and meshing of a million-triangle file) and prints how
-//! long each took to stop. The longest stretch without a poll is the BVH build of the acceleration
-//! stage, inside the crate that builds it.
+//! long each took to stop.
 
 use hemirad::cancel::{CancelToken, Interrupted};
 use hemirad::mesh::MeshSettings;
