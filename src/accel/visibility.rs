@@ -202,8 +202,8 @@ mod tests {
     use crate::scene::{Material, Scene};
     use glam::Vec3;
 
-    #[test]
-    fn a_wall_blocks_and_a_gap_does_not() {
+    /// A unit square wall in the plane x = 0, meshed into about `elements` elements.
+    fn wall(elements: usize) -> Mesh {
         let mut s = Scene::new();
         let m = s.add_material(Material {
             source: None,
@@ -212,7 +212,6 @@ mod tests {
             double_sided: false,
             textures: Default::default(),
         });
-        // A unit square wall in the plane x = 0.
         let p = vec![
             Vec3::new(0.0, 0.0, 0.0),
             Vec3::new(0.0, 1.0, 0.0),
@@ -220,8 +219,12 @@ mod tests {
             Vec3::new(0.0, 0.0, 1.0),
         ];
         s.add_surface("wall", m, p, vec![[0, 1, 2], [0, 2, 3]]).unwrap();
-        let mesh = Mesh::build(&s, &MeshSettings::new(50));
-        let v = Visibility::new(&mesh);
+        Mesh::build(&s, &MeshSettings::new(elements))
+    }
+
+    #[test]
+    fn a_wall_blocks_and_a_gap_does_not() {
+        let v = Visibility::new(&wall(50));
         let n = DVec3::Z;
         assert!(!v.clear(DVec3::new(-1.0, 0.437, 0.611), n, DVec3::new(1.0, 0.437, 0.611), n));
         assert!(!v.clear(DVec3::new(-1.0, 0.1, 0.3), n, DVec3::new(1.0, 0.8, 0.7), n));
@@ -236,22 +239,7 @@ mod tests {
     /// ray-cast rows (`tests/it/modes.rs`).
     #[test]
     fn a_wall_blocks_through_its_edges_and_vertices() {
-        let mut s = Scene::new();
-        let m = s.add_material(Material {
-            source: None,
-            reflectance: Rgb::splat(0.5),
-            emission: Radiance::default(),
-            double_sided: false,
-            textures: Default::default(),
-        });
-        let p = vec![
-            Vec3::new(0.0, 0.0, 0.0),
-            Vec3::new(0.0, 1.0, 0.0),
-            Vec3::new(0.0, 1.0, 1.0),
-            Vec3::new(0.0, 0.0, 1.0),
-        ];
-        s.add_surface("wall", m, p, vec![[0, 1, 2], [0, 2, 3]]).unwrap();
-        let mesh = Mesh::build(&s, &MeshSettings::new(200));
+        let mesh = wall(200);
         let v = Visibility::new(&mesh);
         let mut leaks = Vec::new();
         for f in &mesh.faces {
