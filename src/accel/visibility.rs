@@ -22,8 +22,8 @@ const SURFACE_OFFSET: f64 = 1e-6;
 /// thickness across it), which the slab test meets in a single distance, so a ray through the
 /// edge between two boxes can miss both to f32 rounding; the faces themselves are then tested
 /// by [`hit_distance`], which is closed at their edges, so a slightly larger box only costs a few
-/// more tests. `pad` is
-/// far above the rounding of a slab distance (~1e-7 of the scene's size).
+/// more tests. `pad` must be far above the f32 rounding of a slab distance (~1e-7 of the scene's
+/// size).
 fn pad_boxes(bvh: &mut Bvh2, pad: f32) {
     let pad = Vec3A::splat(pad);
     for node in &mut bvh.nodes {
@@ -234,9 +234,9 @@ mod tests {
     }
 
     /// Segments through the wall's edges and vertices, straight and slanted, are blocked. With
-    /// either the BVH crate's Möller–Trumbore face test or unpadded flat boxes, hundreds of them
-    /// slip through where two faces or two boxes meet, which let light past a baffle in the
-    /// ray-cast rows (`tests/it/modes.rs`).
+    /// the BVH crate's Möller–Trumbore face test hundreds of them slip through where two faces
+    /// meet, which let light past a baffle in the ray-cast rows (`tests/it/modes.rs`); with an
+    /// exact face test and unpadded boxes, as many slip between two flat boxes.
     #[test]
     fn a_wall_blocks_through_its_edges_and_vertices() {
         let mesh = wall(200);

@@ -18,14 +18,32 @@ fn read(name: &str) -> hemirad::render::LinearImage {
     decode_exr(&std::fs::read(&p).unwrap()).unwrap()
 }
 
-/// Off-light relative L2 error and element count of the Cornell box at 256² with `settings`.
+/// One row of the README's accuracy table.
+struct Row {
+    all: f64,
+    off_light: f64,
+    elements: usize,
+    shots: u64,
+    /// Meshing (with adaptive rounds) and solve, seconds.
+    seconds: f64,
+}
+
+/// Relative L2 error (all pixels, off the light) and element count of the Cornell box at 256²
+/// with `settings`.
 fn cornell_error(settings: Settings) -> (f64, f64, usize) {
+    let r = cornell_row(settings);
+    (r.all, r.off_light, r.elements)
+}
+
+fn cornell_row(settings: Settings) -> Row {
     let reference = read("cornell_256.exr");
     let unlit = unlit_pixels(&read("cornell_256_mask.exr"));
     let scene = load_slice(hemirad::DEFAULT_SCENE, &NoExternal, "cornell.gltf", &ImportLimits::default()).unwrap();
     let settings = Settings { width: Some(256), height: Some(256), ..settings };
+    let started = std::time::Instant::now();
     let prepared = pipeline::prepare(scene, &settings, &Caps::default(), 0.0, &CancelToken::new()).unwrap();
     let solved = pipeline::solve(&prepared, &CancelToken::new(), &mut Quiet);
+    let seconds = started.elapsed().as_secs_f64();
     let image = prepared.render(&solved.model, &solved.display, None);
     let all = relative_l2(&image, &reference, None).unwrap();
     let off_light = relative_l2(&image, &reference, Some(&unlit)).unwrap();
@@ -36,30 +54,51 @@ fn cornell_error(settings: Settings) -> (f64, f64, usize) {
         all * 100.0,
         off_light * 100.0
     );
-    (all, off_light, solved.model.mesh.elements.len())
+    Row { all, off_light, elements: solved.model.mesh.elements.len(), shots: solved.solution.progress.shots, seconds }
+}
+
+/// The README's accuracy table, measured (in a release build; times are one run's).
+#[test]
+#[ignore = "a measurement: run with --release -- --ignored --nocapture"]
+fn readme_accuracy_table() {
+    let rows = [
+        ("defaults", Settings::default()),
+        ("`--form-factors hemicube`", Settings { form_factors: FormFactors::Hemicube, ..Settings::default() }),
+        ("`--elements 3500 --hemicube 100`", Settings { elements: 3500, hemicube: Some(100), ..Settings::default() }),
+        ("`--adaptive --elements 5000`", Settings { elements: 5000, adaptive: true, ..Settings::default() }),
+    ];
+    println!("| settings | elements | shots | solve | all pixels | pixels not seeing the light |");
+    for (name, settings) in rows {
+        let r = cornell_row(settings);
+        println!(
+            "| {name} | {} | {} | {:.2} s | {:.2} % | {:.2} % |",
+            r.elements,
+            r.shots,
+            r.seconds,
+            100.0 * r.all,
+            100.0 * r.off_light
+        );
+    }
 }
 
 #[test]
 fn default_settings_are_close_to_the_path_tracer() {
     let (all, off_light, _) = cornell_error(Settings::default());
-    // Measured 1.68 % and 1.50 % (seeds 1 and 2: 1.51 %, 1.50 % off the light); the accuracy
-    // target is 2 %, and off the light the bound keeps what the linear reconstruction and the
-    // strong shots won (1.78 % without them).
+    // Measured: `cargo test --release --test it readme_accuracy_table -- --ignored --nocapture`.
+    // The accuracy target is 2 %, and off the light the bound keeps what the linear
+    // reconstruction and the strong shots won (1.78 % without them).
     assert!(all < 0.02, "all pixels: {all}");
     assert!(off_light < 0.016, "pixels not seeing the light: {off_light}");
 }
 
-/// Adaptive meshing reaches the uniform default mesh's error (1.50 % off the light, 16 882
-/// elements) with at least three times fewer elements (`hemirad render --adaptive --elements
-/// 5000`, which takes R = 256).
+/// Adaptive meshing reaches the uniform default mesh's error off the light with at least three
+/// times fewer elements (`hemirad render --adaptive --elements 5000`, which takes R = 256).
 #[test]
 fn adaptive_meshing_matches_the_uniform_error_with_a_third_of_the_elements() {
     let (_, uniform, n_uniform) = cornell_error(Settings::default());
     let (_, adaptive, n_adaptive) =
         cornell_error(Settings { elements: 5000, adaptive: true, hemicube: None, ..Settings::default() });
     assert!(3 * n_adaptive <= n_uniform, "{n_adaptive} adaptive against {n_uniform} uniform elements");
-    // Measured here: 4 913 elements, 1.50 % against the uniform mesh's 1.50 % (seeds 1 and 2 on
-    // the command line: 1.47 % and 1.46 %).
     assert!(adaptive < uniform * 1.02, "adaptive {adaptive} against uniform {uniform}");
 }
 
@@ -67,9 +106,9 @@ fn adaptive_meshing_matches_the_uniform_error_with_a_third_of_the_elements() {
 /// reference solver (`hemirad::reference`: quadrature kernels, brute-force rays against the scene's
 /// own triangles, Gauss–Seidel) on the same mesh of the Cornell box: element radiosity,
 /// area-weighted relative RMS. Planted in the solver and seen to fail it: emission without the π
-/// of `B = πL` (68 %), every bounce scaled by 0.9 (2.4 %). Not caught: shadow rays of the hybrid's
-/// near field that always come out clear (0.315 %): the hybrid scales each row to the hemicube's
-/// total, and the box has few occluders within the near field of a patch.
+/// of `B = πL` (68 %), every bounce scaled by 0.9 (2.4 %). Not caught here: shadow rays of the
+/// hybrid's near field that always come out clear (0.315 %; the box has few occluders within the
+/// near field of a patch), which `modes::a_baffle_shadows_receivers_inside_the_near_field` catches.
 #[test]
 fn the_progressive_solver_matches_the_reference_solver() {
     let scene = load_slice(hemirad::DEFAULT_SCENE, &NoExternal, "cornell.gltf", &ImportLimits::default()).unwrap();
