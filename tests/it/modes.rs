@@ -39,6 +39,38 @@ fn perpendicular_plates() -> Scene {
     s
 }
 
+/// The perpendicular plates with the receiver turned to face away from the light and made
+/// double-sided: its back elements receive what its front did, in every mode (the hemicube draws
+/// a double-sided face seen from behind as its back element, a single-sided one as an occluder).
+#[test]
+fn a_double_sided_receiver_is_lit_on_its_back_in_every_mode() {
+    let mut s = Scene::new();
+    let light = s.add_material(material(0.0, 1.0));
+    let grey = s.add_material(hemirad::scene::Material { double_sided: true, ..material(0.5, 0.0) });
+    add_quad(&mut s, "light", light, DVec3::ZERO, DVec3::X, DVec3::Y);
+    add_quad(&mut s, "receiver", grey, DVec3::new(0.0, 1.0, 0.0), DVec3::Z, DVec3::X);
+    let model = Model::of(&s, &MeshSettings::new(1024));
+    let exact = 0.5 * std::f64::consts::PI * perpendicular_rectangles(1.0, 1.0, 1.0);
+    let mesh = &model.mesh;
+    for mode in MODES {
+        let settings = SolverSettings { threshold: 1e-6, form_factors: mode, ..SolverSettings::default() };
+        let (b, _, stop) = solve_checked(&model, settings);
+        assert_eq!(stop, StopReason::Converged, "{mode:?}");
+        let (mut sum, mut area) = (0.0, 0.0);
+        for (e, v) in mesh.elements.iter().zip(&b) {
+            if e.surface == 1 && e.side == hemirad::mesh::Side::Back {
+                sum += v.0.r * e.area;
+                area += e.area;
+            }
+        }
+        let got = sum / area;
+        println!("double-sided receiver, back side, {mode:?}: B = {got:.7}, exact {exact:.7}");
+        // Measured: hemicube −0.007 %, hybrid −0.008 %, raycast −0.021 %.
+        let bound = if mode == FormFactors::Raycast { 0.0005 } else { 0.0002 };
+        assert!((got / exact - 1.0).abs() < bound, "{mode:?}: {got} vs {exact}");
+    }
+}
+
 #[test]
 fn perpendicular_plates_in_every_mode() {
     let model = Model::of(&perpendicular_plates(), &MeshSettings::new(1024));
