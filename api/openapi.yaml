@@ -69,7 +69,7 @@ paths:
           model/gltf-binary:
             schema: {type: string, contentMediaType: model/gltf-binary}
           model/gltf+json:
-            schema: {type: string, contentMediaType: model/gltf+json}
+            schema: {$ref: '#/components/schemas/GltfDocument'}
           multipart/form-data:
             schema:
               type: object
@@ -94,6 +94,9 @@ paths:
                 contentMediaType: application/octet-stream
             encoding:
               settings: {contentType: application/json}
+            example:
+              scene: '{"asset":{"version":"2.0"},"scene":0,"scenes":[{"nodes":[0,1,2]}],"nodes":[{"name":"floor","mesh":0},{"name":"light","mesh":1},{"name":"camera","camera":0,"translation":[0,0.6,1.2],"rotation":[-0.2164,0,0,0.9763]}],"materials":[{"name":"grey","pbrMetallicRoughness":{"baseColorFactor":[0.5,0.5,0.5,1],"metallicFactor":0}},{"name":"light","pbrMetallicRoughness":{"baseColorFactor":[0,0,0,1],"metallicFactor":0},"emissiveFactor":[1,1,1]}],"meshes":[{"primitives":[{"attributes":{"POSITION":0},"indices":2,"material":0}]},{"primitives":[{"attributes":{"POSITION":1},"indices":3,"material":1}]}],"buffers":[{"byteLength":120,"uri":"data:application/octet-stream;base64,AAAAvwAAAAAAAAC/AAAAPwAAAAAAAAC/AAAAPwAAAAAAAAA/AAAAvwAAAAAAAAA/zcxMvgAAAD/NzEy+zcxMPgAAAD/NzEy+zcxMPgAAAD/NzEw+zcxMvgAAAD/NzEw+AAACAAEAAAADAAIAAAABAAIAAAACAAMA"}],"bufferViews":[{"buffer":0,"byteOffset":0,"byteLength":48,"target":34962},{"buffer":0,"byteOffset":48,"byteLength":48,"target":34962},{"buffer":0,"byteOffset":96,"byteLength":12,"target":34963},{"buffer":0,"byteOffset":108,"byteLength":12,"target":34963}],"accessors":[{"bufferView":0,"componentType":5126,"count":4,"type":"VEC3","min":[-0.5,0,-0.5],"max":[0.5,0,0.5]},{"bufferView":1,"componentType":5126,"count":4,"type":"VEC3","min":[-0.2,0.5,-0.2],"max":[0.2,0.5,0.2]},{"bufferView":2,"componentType":5123,"count":6,"type":"SCALAR"},{"bufferView":3,"componentType":5123,"count":6,"type":"SCALAR"}],"cameras":[{"type":"perspective","perspective":{"yfov":0.8,"aspectRatio":1.3333,"znear":0.01}}]}'
+              settings: {elements: 500, hemicube: 32, width: 32, height: 24}
       responses:
         '200':
           description: dry_run=true and the scene is valid; nothing was queued.
@@ -892,6 +895,20 @@ components:
             additionalProperties: false
         additionalProperties: {type: boolean, const: false}
       additionalProperties: false
+    GltfDocument:
+      description: >-
+        A glTF 2.0 JSON document (the Khronos glTF 2.0 schema) with its buffers and images as
+        `data:` URIs. Whether it is a usable scene (indices within their vertices, accessors within
+        their buffers, at least one triangle) is more than a JSON Schema can state: such a document
+        is refused with 422 and the reason.
+      type: object
+      required: [asset]
+      properties:
+        asset:
+          type: object
+          required: [version]
+          properties:
+            version: {type: string, pattern: '^[0-9]+\.[0-9]+$'}
     Scene:
       type: object
       required: [file, triangles, elements, patches, emitters, cameras, width, height, warnings]

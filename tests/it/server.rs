@@ -723,6 +723,13 @@ fn hostile_and_broken_uploads_get_problems_while_a_job_carries_on() {
     let body = multipart(&[("file", Some("cornell.bin"), "application/octet-stream", &bin)]);
     post(&url, &multipart_type(), &body).problem(422, "unprocessable");
     post(&url, "multipart/form-data", b"--x\r\n").problem(400, "bad-request");
+    // A settings part with a bad value is refused even when the query gives that setting too.
+    let body = multipart(&[
+        ("scene", Some("s.gltf"), "model/gltf+json", hemirad::DEFAULT_SCENE),
+        ("settings", None, "application/json", br#"{"width": "wide"}"#),
+    ]);
+    let p = post(&format!("{url}&width=64"), &multipart_type(), &body).problem(422, "unprocessable");
+    assert!(p["detail"].as_str().unwrap().contains("settings part"), "{p}");
 
     // Size and media type.
     let big = vec![b' '; 300 << 10];
@@ -1050,6 +1057,29 @@ async fn the_openapi_document_and_the_router_agree() {
             doc["components"]["schemas"][schema]["properties"][name]["maximum"].clone();
     }
     assert_eq!(rest, doc, "only the limits differ");
+}
+
+/// The document's example submission is one a generic client can send as it stands (API fuzzers
+/// start from it, and follow its links to every operation on the job): it is accepted, converges,
+/// and its settings part is the document's own settings schema.
+#[test]
+fn the_documents_example_submission_is_accepted_and_converges() {
+    let doc = openapi();
+    let example = &doc["paths"]["/v1/jobs"]["post"]["requestBody"]["content"]["multipart/form-data"]["example"];
+    let scene = example["scene"].as_str().expect("the example's scene part");
+    conforms("SettingsInput", &example["settings"]);
+    let settings = example["settings"].to_string();
+    let body = multipart(&[
+        ("scene", Some("scene"), "model/gltf+json", scene.as_bytes()),
+        ("settings", None, "application/json", settings.as_bytes()),
+    ]);
+    let s = TestServer::start(test_config());
+    let job = submit(&s, "", &multipart_type(), &body);
+    conforms("Job", &job);
+    let id = job["id"].as_str().unwrap();
+    let done = wait_state(&s, id, "converged");
+    assert_eq!(done["scene"]["cameras"], 1, "{done}");
+    assert_eq!(done["settings"]["elements"], example["settings"]["elements"], "{done}");
 }
 
 #[test]

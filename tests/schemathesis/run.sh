@@ -32,9 +32,10 @@ fi
 DATA=$(mktemp -d /tmp/hemirad-schemathesis-data.XXXXXX)
 LOG="$REPORTS/server.log"
 mkdir -p "$REPORTS"
-# Small caps and short solves, so generated jobs finish quickly; a data dir, so the durable paths
-# are fuzzed too.
-"$HEMIRAD" serve --listen "127.0.0.1:$PORT" --data-dir "$DATA" --workers 1 --queue 8 --max-jobs 64 \
+# Small caps and short solves, so generated jobs finish quickly; a queue deep enough that the jobs
+# the examples and the stateful phase create never meet the (documented) 503 of a full one; a data
+# dir, so the durable paths are fuzzed too.
+"$HEMIRAD" serve --listen "127.0.0.1:$PORT" --data-dir "$DATA" --workers 1 --queue 64 --max-jobs 1024 \
     --max-solve-time 2s --max-elements 5000 --max-image 512 --max-hemicube 128 --retention 10m \
     >"$LOG" 2>&1 &
 SERVER=$!
