@@ -643,8 +643,7 @@ components:
           type: integer
           minimum: 1
           maximum: 200000
-          default: 20000
-          description: 'Element budget for meshing (receivers).'
+          description: 'Element budget for meshing (receivers); default 20000, or with `time_limit` (and uniform meshing, no `hemicube`) the budget planned to fit the time.'
         patch_elements:
           type: integer
           minimum: 1
@@ -671,7 +670,7 @@ components:
           type: number
           exclusiveMinimum: 0
           exclusiveMaximum: 1000000000
-          description: 'Stop after this many seconds of solving (at most the server''s solve limit, which jobs without one get).'
+          description: 'Stop after this many seconds of meshing and solving (at most the server''s solve limit, which jobs without one get). Given without `elements` and `hemicube`, and without `adaptive`, it also chooses the mesh and the hemicube resolution to fit the time.'
         camera:
           type: integer
           minimum: 0
@@ -765,8 +764,7 @@ components:
           type: integer
           minimum: 1
           maximum: 200000
-          default: 20000
-          description: 'Element budget for meshing (receivers).'
+          description: 'Element budget for meshing (receivers): the one given, the default 20000, or the one planned for `time_limit` (the report''s `budget` says why).'
         patch_elements:
           type: integer
           minimum: 1
@@ -793,7 +791,7 @@ components:
           type: [number, 'null']
           exclusiveMinimum: 0
           exclusiveMaximum: 1000000000
-          description: 'Stop after this many seconds of solving (at most the server''s solve limit, which jobs without one get).'
+          description: 'Stop after this many seconds of meshing and solving (at most the server''s solve limit, which jobs without one get). Given without `elements` and `hemicube`, and without `adaptive`, it also chooses the mesh and the hemicube resolution to fit the time.'
         camera:
           type: [integer, 'null']
           minimum: 0
@@ -1024,6 +1022,13 @@ components:
           type: array
           items: {type: number}
         max_row_sum: {type: number}
+        budget:
+          description: >-
+            What the time limit chose when the job left the mesh and the hemicube resolution to it
+            (`time_limit` given, uniform meshing, neither `elements` nor `hemicube`): the element
+            budget, the resolution and the predicted seconds, and the pilot solve they were
+            predicted from. Null otherwise.
+          type: [object, 'null']
     Health:
       type: object
       required: [status]

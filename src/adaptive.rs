@@ -148,7 +148,7 @@ pub fn refine(
     deadline: Option<Instant>,
     observer: &mut dyn Observer,
 ) -> Refined {
-    let budget = settings.elements;
+    let budget = settings.element_budget();
     // Patches split as they grow, so they stay the size they started at (in elements).
     let uniform = MeshSettings { elements_per_patch: settings.patch_elements, ..MeshSettings::new(budget) };
     let patch_cap = adapt.start(&uniform).elements_per_patch;
@@ -264,7 +264,7 @@ mod tests {
         quad(&mut s, grey, Vec3::new(-2.0, 0.0, -2.0), Vec3::Z * 4.0, Vec3::X * 4.0); // floor, up
         quad(&mut s, lamp, Vec3::new(-0.1, 2.0, -0.1), Vec3::X * 0.2, Vec3::Z * 0.2); // lamp, down
         quad(&mut s, grey, Vec3::new(-0.5, 1.0, -0.5), Vec3::X, Vec3::Z); // blocker, facing down
-        let settings = Settings { elements: 4000, hemicube: Some(64), adaptive: true, ..Settings::default() };
+        let settings = Settings { elements: Some(4000), hemicube: Some(64), adaptive: true, ..Settings::default() };
         let adapt = AdaptiveSettings::default();
         let start = Model::of(&s, &adapt.start(&MeshSettings::new(4000)));
         let refined = refine(&Arc::new(start), &settings, &adapt, &CancelToken::new(), None, &mut crate::solver::Quiet);
@@ -311,7 +311,7 @@ mod tests {
             &crate::scene::ImportLimits::default(),
         )
         .unwrap();
-        let settings = Settings { elements: 1500, hemicube: Some(64), adaptive: true, ..Settings::default() };
+        let settings = Settings { elements: Some(1500), hemicube: Some(64), adaptive: true, ..Settings::default() };
         let adapt = AdaptiveSettings { rounds: 3, ..AdaptiveSettings::default() };
         let start = Arc::new(Model::of(&scene, &adapt.start(&MeshSettings::new(1500))));
         let run = || refine(&start, &settings, &adapt, &CancelToken::new(), None, &mut crate::solver::Quiet).model;

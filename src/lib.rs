@@ -30,6 +30,7 @@ pub mod adaptive;
 pub mod analytic;
 pub mod bake;
 pub mod bench;
+pub mod budget;
 pub mod cancel;
 pub mod color;
 pub mod formfactor;

@@ -1,12 +1,14 @@
 //! One render job from settings to images: the part the CLI and the server share.
 //!
 //! [`prepare`] checks the [`Settings`] against [`Caps`], picks the view, decides the sky, adds the
-//! ground and builds the model (mesh and acceleration stage); [`solve`] runs it — for adaptive meshing the refinement rounds first,
+//! ground, plans the mesh for a time budget ([`crate::budget`]) and builds the model (mesh and
+//! acceleration stage); [`solve`] runs it — for adaptive meshing the refinement rounds first,
 //! under the same cancellation, time limit and observer as the solve proper — and
 //! [`Prepared::render`] makes a picture of any state. Every stage polls the job's cancellation,
 //! so a cancel takes effect within a fraction of a second whichever stage is running.
 
 use crate::adaptive::{self, AdaptiveSettings, AdaptiveStats};
+use crate::budget::{self, Plan};
 use crate::cancel::{CancelToken, Interrupted};
 use crate::color::Radiosity;
 use crate::mesh::MeshSettings;
@@ -16,7 +18,7 @@ use crate::scene::{Camera, Scene, SceneError};
 use crate::settings::{Caps, Settings, SettingsError, SkyChoice, DEFAULT_SKY};
 use crate::solver::{Observer, Solution, Solver, StopReason};
 use std::sync::Arc;
-use std::time::Instant;
+use std::time::{Duration, Instant};
 use thiserror::Error;
 
 /// Why a job could not start.
@@ -38,6 +40,8 @@ pub enum PipelineError {
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct Timings {
     pub import: f64,
+    /// The time budget's pilot solve ([`crate::budget::plan`]); 0 without one.
+    pub plan: f64,
     pub mesh: f64,
     pub solve: f64,
     pub render: f64,
@@ -59,11 +63,14 @@ pub struct Prepared {
     pub scene_cameras: Vec<Camera>,
     pub warnings: Vec<String>,
     pub timings: Timings,
+    /// What the time budget chose, when it chose the mesh (`settings` carries the choices).
+    pub plan: Option<Plan>,
 }
 
 /// Picks the view, lights the scene with the sky the settings choose and stands it on the ground
-/// they ask for, and meshes it. `import_seconds` is carried into the timings; `cancel` is polled
-/// while meshing.
+/// they ask for, and meshes it — for a time budget, to the element budget and hemicube resolution
+/// [`budget::plan`] chooses, which the prepared settings then carry. `import_seconds` is carried
+/// into the timings; `cancel` is polled while planning and meshing.
 ///
 /// Under `sky = auto` a scene that brings no light — no emissive surface, no `KHR_lights_punctual`
 /// light — is lit by [`DEFAULT_SKY`], with a warning that says so; a scene with any light of its
@@ -78,7 +85,7 @@ pub fn prepare(
 ) -> Result<Prepared, PipelineError> {
     settings.validate(caps)?;
     let camera = scene.view(settings.camera)?;
-    let (width, height) = settings.image_size(&camera);
+    let (width, height) = settings.image_size(&camera, caps);
     if width > caps.max_width || height > caps.max_height {
         return Err(PipelineError::ImageTooLarge {
             width,
@@ -87,13 +94,35 @@ pub fn prepare(
             max_height: caps.max_height,
         });
     }
-    let t = Instant::now();
     if let Some(reflectance) = settings.ground {
         crate::scene::ground::add_ground(&mut scene, reflectance);
     }
+    let t = Instant::now();
+    let mut settings = settings.clone();
+    let (mut plan_seconds, mut pilot_model) = (0.0, None);
+    let plan = if settings.plans_for_time() {
+        let light = |model: &mut Model| {
+            light_the_sky(model, settings.sky);
+        };
+        let (plan, model) = budget::plan(&scene, &settings, caps, &light, cancel)
+            .map_err(|Interrupted| PipelineError::Cancelled("planning"))?;
+        settings.elements = Some(plan.elements);
+        settings.hemicube = Some(plan.hemicube);
+        (plan_seconds, pilot_model) = (t.elapsed().as_secs_f64(), model);
+        Some(plan)
+    } else {
+        None
+    };
+    // The budget in force, as the report and a stored job write it (within the caps like any).
+    settings.elements.get_or_insert(settings.element_budget());
+    settings.validate(caps)?;
+    let t = Instant::now();
     let interrupted = || cancel.is_cancelled();
-    let mut model = Model::build(&scene, &mesh_settings(settings), &interrupted)
-        .map_err(|Interrupted| PipelineError::Cancelled("meshing"))?;
+    let mut model = match pilot_model {
+        Some(model) => model,
+        None => Model::build(&scene, &mesh_settings(&settings), &interrupted)
+            .map_err(|Interrupted| PipelineError::Cancelled("meshing"))?,
+    };
     let mesh_seconds = t.elapsed().as_secs_f64();
     if model.mesh.elements.is_empty() {
         let why = if scene.stats.triangles == 0 {
@@ -105,41 +134,53 @@ pub fn prepare(
     }
     let mut warnings = scene.warnings.clone();
     warnings.extend(model.mesh.warnings.iter().cloned());
-    // Emission as meshed: an emissive factor under a black emissive texture emits nothing.
-    let own_light = !model.lights.is_empty() || model.mesh.elements.iter().any(|e| e.emission.max_channel() > 0.0);
-    match settings.sky {
-        SkyChoice::Given(sky) => model.lights.sky = Some(sky),
-        SkyChoice::Auto if !own_light => {
-            model.lights.sky = Some(DEFAULT_SKY);
-            warnings.push(format!(
-                "the scene brings no light (no emissive surface, no KHR_lights_punctual light): it is lit by a \
-                 uniform sky of radiance {DEFAULT_SKY} W/(m² sr); set sky (--sky) to none to turn it off, or to \
-                 another sky"
-            ));
-        }
-        SkyChoice::None if !own_light => {
-            warnings.push("no surface emits light (emissiveFactor is zero everywhere) and there is no light or sky: the image is black".into());
-        }
-        SkyChoice::Auto | SkyChoice::None => {}
-    }
+    warnings.extend(light_the_sky(&mut model, settings.sky));
     Ok(Prepared {
         camera,
         width,
         height,
-        settings: settings.clone(),
+        settings,
         triangles: scene.stats.triangles,
         emitters: scene.emitter_count() + usize::from(model.lights.sky.is_some()),
         cameras: scene.cameras.len(),
         scene_cameras: scene.cameras,
         warnings,
-        timings: Timings { import: import_seconds, mesh: mesh_seconds, ..Timings::default() },
+        timings: Timings { import: import_seconds, plan: plan_seconds, mesh: mesh_seconds, ..Timings::default() },
+        plan,
         model: Arc::new(model),
     })
 }
 
+/// Gives `model` the sky that `sky` chooses for it; the warning that says what was decided when the
+/// scene brings no light of its own.
+fn light_the_sky(model: &mut Model, sky: SkyChoice) -> Option<String> {
+    // Emission as meshed: an emissive factor under a black emissive texture emits nothing.
+    let own_light = !model.lights.is_empty() || model.mesh.elements.iter().any(|e| e.emission.max_channel() > 0.0);
+    match sky {
+        SkyChoice::Given(sky) => {
+            model.lights.sky = Some(sky);
+            None
+        }
+        SkyChoice::Auto if !own_light => {
+            model.lights.sky = Some(DEFAULT_SKY);
+            Some(format!(
+                "the scene brings no light (no emissive surface, no KHR_lights_punctual light): it is lit by a \
+                 uniform sky of radiance {DEFAULT_SKY} W/(m² sr); set sky (--sky) to none to turn it off, or to \
+                 another sky"
+            ))
+        }
+        SkyChoice::None if !own_light => Some(
+            "no surface emits light (emissiveFactor is zero everywhere) and there is no light or sky: the image is black"
+                .into(),
+        ),
+        SkyChoice::Auto | SkyChoice::None => None,
+    }
+}
+
 /// How the settings mesh: the uniform mesh of the budget, or adaptive meshing's starting mesh.
 fn mesh_settings(settings: &Settings) -> MeshSettings {
-    let uniform = MeshSettings { elements_per_patch: settings.patch_elements, ..MeshSettings::new(settings.elements) };
+    let uniform =
+        MeshSettings { elements_per_patch: settings.patch_elements, ..MeshSettings::new(settings.element_budget()) };
     if settings.adaptive {
         AdaptiveSettings::default().start(&uniform)
     } else {
@@ -161,11 +202,14 @@ pub struct Solved {
 }
 
 /// Solves a prepared job: adaptive refinement first when asked (its rough solves count against the
-/// time limit and stop on `cancel`), then the solve proper on the final model. `observer` sees
-/// every shot and every model.
+/// time limit and stop on `cancel`), then the solve proper on the final model. The time limit
+/// counts the planning and meshing that [`prepare`] did. `observer` sees every shot and every
+/// model.
 pub fn solve(prepared: &Prepared, cancel: &CancelToken, observer: &mut dyn Observer) -> Solved {
     let started = Instant::now();
     let mut settings = prepared.settings.solver();
+    let spent = Duration::from_secs_f64(prepared.timings.plan + prepared.timings.mesh);
+    settings.time_limit = settings.time_limit.map(|t| t.saturating_sub(spent));
     let mut model = prepared.model.clone();
     let mut refinement = None;
     let mut stopped = None;

@@ -52,6 +52,8 @@ pub struct SurfaceReport {
 #[derive(Clone, Debug, Serialize, PartialEq)]
 pub struct TimingsReport {
     pub import: f64,
+    /// The time budget's pilot solve (0 without a budget).
+    pub plan: f64,
     pub mesh: f64,
     pub solve: f64,
     pub render: f64,
@@ -104,6 +106,9 @@ pub struct Report {
     pub ambient_irradiance: [f64; 3],
     /// Largest Σ_j F_ij of any shot (≤ 1; 1 in a closed scene).
     pub max_row_sum: f64,
+    /// What the time limit chose (the mesh and the hemicube resolution, from a pilot solve), or
+    /// `null` when the settings chose them.
+    pub budget: Option<crate::budget::Plan>,
 }
 
 /// Everything a report is made from.
@@ -164,6 +169,7 @@ impl Report {
             stop_reason: input.stop.as_str(),
             timings: TimingsReport {
                 import: t.import,
+                plan: t.plan,
                 mesh: t.mesh,
                 solve: t.solve,
                 render: t.render,
@@ -189,6 +195,7 @@ impl Report {
             },
             ambient_irradiance: input.ambient.0.to_array(),
             max_row_sum: input.max_row_sum,
+            budget: p.plan.clone(),
         }
     }
 }

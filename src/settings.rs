@@ -38,9 +38,10 @@ pub struct Settings {
     /// Image height in pixels (default from the width and the camera's aspect ratio).
     #[arg(long)]
     pub height: Option<usize>,
-    /// Element budget for meshing (receivers).
-    #[arg(long, default_value_t = DEFAULT_ELEMENTS)]
-    pub elements: usize,
+    /// Element budget for meshing (receivers) [default: 20000, or with a time limit and uniform
+    /// meshing, the budget that fits the time].
+    #[arg(long)]
+    pub elements: Option<usize>,
     /// Elements per shooting patch (1: every element shoots).
     #[arg(long, default_value_t = crate::mesh::DEFAULT_ELEMENTS_PER_PATCH)]
     pub patch_elements: usize,
@@ -53,7 +54,8 @@ pub struct Settings {
     /// Stop after this many shots.
     #[arg(long)]
     pub max_shots: Option<u64>,
-    /// Stop after this many seconds of solving.
+    /// Stop after this many seconds of meshing and solving. With uniform meshing and neither
+    /// `elements` nor `hemicube` given, the mesh and the hemicube resolution are chosen to fit it.
     #[arg(long)]
     pub time_limit: Option<f64>,
     /// Render from the N-th camera in scene-graph order (0-based) [default: the first perspective
@@ -258,7 +260,7 @@ impl Settings {
         [
             ("width", self.width.map(|v| v as f64)),
             ("height", self.height.map(|v| v as f64)),
-            ("elements", Some(self.elements as f64)),
+            ("elements", self.elements.map(|v| v as f64)),
             ("patch_elements", Some(self.patch_elements as f64)),
             ("hemicube", self.hemicube.map(|v| v as f64)),
             ("threshold", Some(self.threshold)),
@@ -303,6 +305,17 @@ impl Settings {
         Ok(())
     }
 
+    /// The element budget in force: the one given (or planned), else [`DEFAULT_ELEMENTS`].
+    pub fn element_budget(&self) -> usize {
+        self.elements.unwrap_or(DEFAULT_ELEMENTS)
+    }
+
+    /// Whether the mesh and the hemicube resolution are left to the time budget
+    /// ([`crate::budget::plan`]): a time limit, uniform meshing, and neither chosen by hand.
+    pub fn plans_for_time(&self) -> bool {
+        self.time_limit.is_some() && !self.adaptive && self.elements.is_none() && self.hemicube.is_none()
+    }
+
     /// The hemicube resolution in force: the one given, else the default for the meshing mode.
     pub fn hemicube_resolution(&self) -> usize {
         self.hemicube.unwrap_or(if self.adaptive {
@@ -332,14 +345,37 @@ impl Settings {
     }
 
     /// Image size: explicit sizes win; a missing one follows the camera's aspect (1:1 if none).
-    pub fn image_size(&self, camera: &Camera) -> (usize, usize) {
+    /// With neither given, [`DEFAULT_WIDTH`] wide, shrunk (keeping the aspect) to fit `caps`.
+    pub fn image_size(&self, camera: &Camera, caps: &Caps) -> (usize, usize) {
         let aspect = f64::from(camera.aspect().unwrap_or(1.0)).clamp(1e-3, 1e3);
+        let tall = |w: f64| ((w / aspect).round() as usize).max(1);
+        let wide = |h: f64| ((h * aspect).round() as usize).max(1);
         match (self.width, self.height) {
             (Some(w), Some(h)) => (w, h),
-            (Some(w), None) => (w, ((w as f64 / aspect).round() as usize).max(1)),
-            (None, Some(h)) => (((h as f64 * aspect).round() as usize).max(1), h),
-            (None, None) => (DEFAULT_WIDTH, ((DEFAULT_WIDTH as f64 / aspect).round() as usize).max(1)),
+            (Some(w), None) => (w, tall(w as f64)),
+            (None, Some(h)) => (wide(h as f64), h),
+            (None, None) => {
+                let w = (DEFAULT_WIDTH.min(caps.max_width) as f64).min(caps.max_height as f64 * aspect).max(1.0);
+                (w.round() as usize, tall(w).min(caps.max_height))
+            }
         }
+    }
+
+    /// `self` with each setting that was not given and whose default lies beyond `caps` at the
+    /// cap instead (a server may allow less than the defaults: a job that names no element budget
+    /// then gets the most it allows, not a refusal). A time budget's plan chooses within the caps
+    /// by itself ([`crate::budget`]).
+    pub fn defaults_within(mut self, caps: &Caps) -> Settings {
+        if self.plans_for_time() {
+            return self;
+        }
+        if self.elements.is_none() && DEFAULT_ELEMENTS > caps.max_elements {
+            self.elements = Some(caps.max_elements);
+        }
+        if self.hemicube.is_none() && self.hemicube_resolution() > caps.max_hemicube {
+            self.hemicube = Some((caps.max_hemicube & !1).max(2));
+        }
+        self
     }
 
     /// Settings from `name=value` pairs (query parameters, or a JSON object flattened to them),
@@ -447,7 +483,7 @@ mod tests {
     #[test]
     fn the_defaults_parse_and_validate() {
         let s = Settings::default();
-        assert_eq!(s.elements, DEFAULT_ELEMENTS);
+        assert_eq!(s.element_budget(), DEFAULT_ELEMENTS);
         assert_eq!(s.form_factors, FormFactors::Hybrid);
         assert_eq!(s.hemicube_resolution(), crate::solver::DEFAULT_HEMICUBE);
         s.validate(&Caps::default()).unwrap();
@@ -461,7 +497,7 @@ mod tests {
         let s = Settings {
             width: Some(320),
             height: Some(200),
-            elements: 1234,
+            elements: Some(1234),
             patch_elements: 4,
             hemicube: Some(64),
             threshold: 0.02,
@@ -510,7 +546,7 @@ mod tests {
     #[test]
     fn later_pairs_win_and_unknown_or_bad_ones_are_named() {
         let s = Settings::from_pairs([("elements", "10".to_owned()), ("elements", "20".to_owned())]).unwrap();
-        assert_eq!(s.elements, 20);
+        assert_eq!(s.elements, Some(20));
         assert!(Settings::from_pairs([("colour", "red".to_owned())]).unwrap_err().contains("colour"));
         assert!(Settings::from_pairs([("elements", "many".to_owned())]).is_err());
         let e = Settings { hemicube: Some(33), ..Settings::default() }.validate(&Caps::default()).unwrap_err();
@@ -564,7 +600,7 @@ mod tests {
         assert_eq!(names[..2], ["width", "height"], "declaration order");
         let get = |n: &str| described.iter().find(|d| d.name == n).unwrap();
         assert_eq!(get("elements").kind, Kind::Integer);
-        assert_eq!(get("elements").default, DEFAULT_ELEMENTS);
+        assert_eq!(get("elements").default, serde_json::Value::Null, "20000, or planned for the time limit");
         assert_eq!(get("elements").bounds.map(|b| b.max), Some(777.0));
         assert_eq!(get("width").kind, Kind::Integer);
         assert_eq!(get("width").default, serde_json::Value::Null);

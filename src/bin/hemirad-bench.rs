@@ -268,7 +268,7 @@ fn rows_for(
         let settings = Settings {
             width: Some(256),
             height: Some(256),
-            elements: case.elements,
+            elements: Some(case.elements),
             patch_elements: case.patch_elements,
             ..Settings::default()
         };

@@ -94,6 +94,19 @@ pub fn run(args: RenderArgs) -> Result<()> {
         for w in &prepared.warnings {
             eprintln!("warning: {w}");
         }
+        if let Some(plan) = &prepared.plan {
+            eprintln!(
+                "time limit {} s: element budget {}, hemicube {}, predicted {:.2} s of meshing and solving \
+                 (from a pilot solve of {} elements, {} shots in {:.3} s)",
+                plan.time_limit,
+                plan.elements,
+                plan.hemicube,
+                plan.predicted_seconds,
+                plan.pilot.elements,
+                plan.pilot.shots,
+                plan.pilot.mesh_seconds + plan.pilot.solve_seconds
+            );
+        }
     }
 
     let bar = ProgressBar::new(1000);

@@ -283,9 +283,12 @@ async fn submit(State(st): State<Shared>, req: Request) -> Result<Response, ApiE
     let parsed = given.parse().map_err(|e| ApiError::Unprocessable(format!("invalid settings: {e}")))?;
     let settings = wire::within_limits(parsed, &st.config.caps, st.config.max_solve_time)?;
     let (fingerprint, source) = (up.fingerprint, up.source());
-    let (prepared, summary) = import(&st, up, settings.clone()).await?;
+    let (prepared, summary) = import(&st, up, settings).await?;
+    // The settings in force: with the element budget and resolution a time budget chose, so that
+    // the job is meshed the same way wherever it is rebuilt.
+    let settings = prepared.settings.clone();
     if dry_run {
-        let view = DryRunView { valid: true, scene: wire::SceneView::of(&summary), settings: settings.clone() };
+        let view = DryRunView { valid: true, scene: wire::SceneView::of(&summary), settings };
         return Ok((StatusCode::OK, Json(view)).into_response());
     }
     let mut record = JobRecord::new(settings, summary, st.config.retention);

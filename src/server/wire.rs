@@ -42,12 +42,16 @@ impl GivenSettings {
     }
 }
 
-/// The settings in force: `s` with the server's solve limit as its time limit when it has none,
-/// validated against the server's caps.
+/// The settings in force: `s` with the server's solve limit as its time limit when it has none
+/// (a limit the job did not ask for: its mesh is the default one, not one planned for that time),
+/// defaults beyond the server's caps at the caps, validated against them.
 pub fn within_limits(mut s: Settings, caps: &Caps, max_solve: Duration) -> Result<Settings, SettingsError> {
     let max_secs = max_solve.as_secs_f64();
     match s.time_limit {
-        None => s.time_limit = Some(max_secs),
+        None => {
+            s.elements = s.elements.or(Some(crate::settings::DEFAULT_ELEMENTS.min(caps.max_elements)));
+            s.time_limit = Some(max_secs);
+        }
         Some(t) if t > max_secs => {
             return Err(SettingsError {
                 name: "time_limit",
@@ -56,6 +60,7 @@ pub fn within_limits(mut s: Settings, caps: &Caps, max_solve: Duration) -> Resul
         }
         Some(_) => {}
     }
+    let s = s.defaults_within(caps);
     s.validate(caps)?;
     Ok(s)
 }
@@ -329,8 +334,16 @@ mod tests {
         let resolve = |g: GivenSettings| within_limits(g.parse().unwrap(), &caps, max);
         let s = resolve(given("")).unwrap();
         assert_eq!(s.time_limit, Some(60.0));
-        assert_eq!(s.elements, Settings::default().elements);
+        assert_eq!(s.elements, Some(crate::settings::DEFAULT_ELEMENTS), "the server's limit is a cut, not a plan");
+        assert_eq!(resolve(given("time_limit=5")).unwrap().elements, None, "left to the plan");
+        assert_eq!(resolve(given("time_limit=5&elements=900")).unwrap().elements, Some(900));
         assert_eq!(resolve(given("time_limit=61")).unwrap_err().name, "time_limit");
+        // Defaults beyond a server's caps come down to them; values given are refused.
+        let small = Caps { max_elements: 700, max_hemicube: 41, ..Caps::default() };
+        let s = within_limits(given("").parse().unwrap(), &small, max).unwrap();
+        assert_eq!((s.elements, s.hemicube), (Some(700), Some(40)));
+        let e = within_limits(given("elements=701").parse().unwrap(), &small, max).unwrap_err();
+        assert_eq!(e.name, "elements");
         assert_eq!(resolve(given("hemicube=33")).unwrap_err().name, "hemicube");
         assert_eq!(resolve(given("weak_shot=3")).unwrap_err().name, "weak_shot");
         let part = GivenSettings::from_json(br#"{"width": 10, "height": 20, "form_factors": "raycast"}"#).unwrap();

@@ -232,7 +232,12 @@ def check_form(page):
     assert len(fields) == len(schema["properties"]), (len(fields), len(schema["properties"]))
     elements = page.el("setting-elements")
     assert elements.get_attribute("max") == str(MAX_ELEMENTS), elements.get_attribute("max")
-    assert elements.get_attribute("value") == str(schema["properties"]["elements"]["default"])
+    # No fixed default: 20000, or planned for a time limit; the field says so and sends nothing.
+    assert "default" not in schema["properties"]["elements"], schema["properties"]["elements"]
+    assert elements.get_attribute("value") == "", elements.get_attribute("value")
+    assert elements.get_attribute("placeholder") == "automatic", elements.get_attribute("placeholder")
+    supersample = page.el("setting-supersample")
+    assert supersample.get_attribute("value") == str(schema["properties"]["supersample"]["default"])
     tonemap = [o.get_attribute("value") for o in page.el("setting-tonemap").find_elements(By.TAG_NAME, "option")]
     assert tonemap == schema["properties"]["tonemap"]["enum"], tonemap
 

@@ -319,7 +319,7 @@ fn feature_scene() -> (String, Vec<u8>) {
 #[test]
 fn a_bake_carries_names_cameras_lights_and_textures_over() {
     let (doc, png) = feature_scene();
-    let settings = Settings { width: Some(64), height: Some(64), elements: 600, ..Settings::default() };
+    let settings = Settings { width: Some(64), height: Some(64), elements: Some(600), ..Settings::default() };
     let (prepared, solved) = solved(doc.as_bytes(), settings);
     let glb = Format::GLB.encode(&frame(&prepared, &solved)).unwrap();
     let gltf = gltf::Gltf::from_slice(&glb).unwrap();
@@ -419,8 +419,13 @@ fn khronos_validator(files: &[PathBuf]) -> (String, bool) {
 #[test]
 fn bakes_pass_the_khronos_validator() {
     let dir = tempfile::tempdir().unwrap();
-    let quick =
-        Settings { width: Some(64), height: Some(64), elements: 3000, max_shots: Some(300), ..Settings::default() };
+    let quick = Settings {
+        width: Some(64),
+        height: Some(64),
+        elements: Some(3000),
+        max_shots: Some(300),
+        ..Settings::default()
+    };
     let mut files = Vec::new();
     let mut bake = |name: &str, prepared: &Prepared, solved: &Solved| {
         let path = dir.path().join(format!("{name}.glb"));

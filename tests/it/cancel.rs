@@ -85,7 +85,7 @@ fn solves_and_refinement_stop_when_cancelled() {
         assert_eq!(solver.run(&cancel, &mut Quiet), StopReason::Cancelled, "{ff}");
         assert_eq!(solver.progress().shots, 0);
     }
-    let settings = Settings { elements: 3000, adaptive: true, ..Settings::default() };
+    let settings = Settings { elements: Some(3000), adaptive: true, ..Settings::default() };
     let prepared = pipeline::prepare(cornell(), &settings, &Caps::default(), 0.0, &CancelToken::new()).unwrap();
     let cancel = CancelToken::new();
     /// Cancels after the first rough shot of the first refinement round.
@@ -156,7 +156,7 @@ fn cancel_latency_at_200000_elements() {
             time_cancel(Duration::from_millis(1500), |c| Solver::new(&model, settings.solver()).run(c, &mut Quiet));
         println!("{ff} solve of {} elements: {stop:?}, stopped {s:.3} s after the cancel", model.mesh.elements.len());
     }
-    let settings = Settings { elements: 200_000, adaptive: true, ..Settings::default() };
+    let settings = Settings { elements: Some(200_000), adaptive: true, ..Settings::default() };
     let prepared = pipeline::prepare(cornell(), &settings, &Caps::default(), 0.0, &CancelToken::new()).unwrap();
     for delay_ms in [1000, 4000] {
         let (solved, s) = time_cancel(Duration::from_millis(delay_ms), |c| pipeline::solve(&prepared, c, &mut Quiet));

@@ -56,6 +56,48 @@ fn render_writes_png_exr_and_report_for_the_built_in_scene() {
     }
 }
 
+/// `--time-limit` alone chooses the mesh and the hemicube resolution from a pilot solve; the report
+/// says what it chose, and its settings in force mesh the scene the same way when given by hand
+/// (what a restarted or remote job relies on). With an element budget given, nothing is planned.
+#[test]
+fn a_time_limit_chooses_the_mesh_and_the_report_says_how() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = |args: &[&str]| {
+        let report = dir.path().join("r.json");
+        let out = hemirad()
+            .args(["render", "--width", "32", "--height", "24"])
+            .args(args)
+            .arg("-o")
+            .arg(dir.path().join("c.png"))
+            .arg("--report")
+            .arg(&report)
+            .output()
+            .unwrap();
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        let r: serde_json::Value = serde_json::from_slice(&std::fs::read(&report).unwrap()).unwrap();
+        (r, String::from_utf8_lossy(&out.stderr).into_owned())
+    };
+    let (r, stderr) = run(&["--time-limit", "0.5"]);
+    let plan = &r["budget"];
+    assert_eq!(plan["time_limit"], 0.5, "{r}");
+    assert!(stderr.contains("time limit 0.5 s: element budget"), "{stderr}");
+    let (elements, hemicube) = (plan["elements"].as_u64().unwrap(), plan["hemicube"].as_u64().unwrap());
+    assert!(elements >= 1 && hemicube >= 2 && hemicube % 2 == 0, "{plan}");
+    assert!(plan["pilot"]["shots"].as_u64().unwrap() > 0, "the pilot solved: {plan}");
+    assert!(plan["predicted_seconds"].as_f64().unwrap() > 0.0, "{plan}");
+    assert_eq!((&r["settings"]["elements"], &r["settings"]["hemicube"]), (&plan["elements"], &plan["hemicube"]));
+    assert!(r["timings"]["plan"].as_f64().unwrap() > 0.0);
+    // The settings in force, given by hand, are the same mesh.
+    let (again, _) = run(&["--elements", &elements.to_string(), "--hemicube", &hemicube.to_string()]);
+    assert!(again["budget"].is_null(), "{again}");
+    assert_eq!(again["elements"], r["elements"]);
+    // A budget of one's own is never replanned.
+    let (own, _) = run(&["--time-limit", "0.5", "--elements", "800"]);
+    assert!(own["budget"].is_null(), "{own}");
+    assert_eq!(own["settings"]["elements"], 800);
+    assert_eq!(own["timings"]["plan"], 0.0);
+}
+
 #[test]
 fn same_settings_give_the_same_bytes() {
     let dir = tempfile::tempdir().unwrap();

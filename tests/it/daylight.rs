@@ -129,8 +129,13 @@ fn scenes_with_sun_sky_and_ground_keep_the_ledger() {
     inward_box(&mut s, DVec3::new(1.0, 1.0, 1.0), [m; 6]);
     s.lights.suns.push(sun(DVec3::new(0.5, -1.0, 0.3), 5.0));
     for sky in [SkyChoice::Auto, SkyChoice::Given(Sky::Overcast(Radiance(Rgb::splat(2.0))))] {
-        let job =
-            Settings { sky, ground: Some(0.4), max_shots: Some(40), elements: 600, ..crate::invariants::settings() };
+        let job = Settings {
+            sky,
+            ground: Some(0.4),
+            max_shots: Some(40),
+            elements: Some(600),
+            ..crate::invariants::settings()
+        };
         let outcome = check_scene(s.clone(), &job);
         assert!(matches!(outcome, Outcome::Solved(StopReason::Converged | StopReason::MaxShots)), "{outcome:?}");
     }
@@ -194,8 +199,11 @@ fn a_scene_with_no_light_is_lit_by_the_default_sky_with_a_warning() {
 #[test]
 fn pixels_that_see_nothing_show_the_sky_and_alpha_stays_coverage() {
     let l = Rgb::new(2.0, 1.0, 0.25);
-    let settings =
-        Settings { sky: SkyChoice::Given(Sky::Uniform(Radiance(l))), elements: 200, ..crate::invariants::settings() };
+    let settings = Settings {
+        sky: SkyChoice::Given(Sky::Uniform(Radiance(l))),
+        elements: Some(200),
+        ..crate::invariants::settings()
+    };
     let p = prepare(gltf_scene(None, 0.0), &settings);
     let b = vec![Radiosity::default(); p.model.mesh.elements.len()];
     let image = p.render(&p.model, &b, Some((32, 32)));
@@ -227,7 +235,7 @@ fn a_ground_under_an_object_catches_its_shadow() {
     add_quad(&mut s, "top", m, DVec3::new(0.0, 1.0, 0.0), DVec3::Z, DVec3::X);
     add_quad(&mut s, "post", m, DVec3::new(0.5, 0.0, 0.4), DVec3::Y, DVec3::Z * 0.2);
     s.lights.suns.push(sun(DVec3::NEG_Y, 1.0));
-    let settings = Settings { ground: Some(0.5), sky: SkyChoice::None, elements: 2000, ..Settings::default() };
+    let settings = Settings { ground: Some(0.5), sky: SkyChoice::None, elements: Some(2000), ..Settings::default() };
     let p = prepare(s, &settings);
     let solved = pipeline::solve(&p, &CancelToken::new(), &mut Quiet);
     let mesh = &solved.model.mesh;

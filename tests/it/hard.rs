@@ -9,7 +9,7 @@ use hemirad::solver::{Quiet, Solver, StopReason};
 
 fn settings() -> Settings {
     Settings {
-        elements: 400,
+        elements: Some(400),
         hemicube: Some(32),
         width: Some(48),
         height: Some(48),

@@ -37,7 +37,7 @@ pub fn settings() -> Settings {
     Settings {
         width: Some(16),
         height: Some(16),
-        elements: 200,
+        elements: Some(200),
         patch_elements: 4,
         hemicube: Some(8),
         max_shots: Some(6),

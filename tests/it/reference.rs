@@ -24,8 +24,10 @@ struct Row {
     off_light: f64,
     elements: usize,
     shots: u64,
-    /// Meshing (with adaptive rounds) and solve, seconds.
+    /// Planning, meshing (with adaptive rounds) and solve, seconds.
     seconds: f64,
+    hemicube: usize,
+    stop: &'static str,
 }
 
 /// Relative L2 error (all pixels, off the light) and element count of the Cornell box at 256²
@@ -54,7 +56,15 @@ fn cornell_row(settings: Settings) -> Row {
         all * 100.0,
         off_light * 100.0
     );
-    Row { all, off_light, elements: solved.model.mesh.elements.len(), shots: solved.solution.progress.shots, seconds }
+    Row {
+        all,
+        off_light,
+        elements: solved.model.mesh.elements.len(),
+        shots: solved.solution.progress.shots,
+        seconds,
+        hemicube: prepared.settings.hemicube_resolution(),
+        stop: solved.solution.stop.as_str(),
+    }
 }
 
 /// The README's accuracy table, measured (in a release build; times are one run's).
@@ -64,8 +74,11 @@ fn readme_accuracy_table() {
     let rows = [
         ("defaults", Settings::default()),
         ("`--form-factors hemicube`", Settings { form_factors: FormFactors::Hemicube, ..Settings::default() }),
-        ("`--elements 3500 --hemicube 100`", Settings { elements: 3500, hemicube: Some(100), ..Settings::default() }),
-        ("`--adaptive --elements 5000`", Settings { elements: 5000, adaptive: true, ..Settings::default() }),
+        (
+            "`--elements 3500 --hemicube 100`",
+            Settings { elements: Some(3500), hemicube: Some(100), ..Settings::default() },
+        ),
+        ("`--adaptive --elements 5000`", Settings { elements: Some(5000), adaptive: true, ..Settings::default() }),
     ];
     println!("| settings | elements | shots | solve | all pixels | pixels not seeing the light |");
     for (name, settings) in rows {
@@ -97,7 +110,7 @@ fn default_settings_are_close_to_the_path_tracer() {
 fn adaptive_meshing_matches_the_uniform_error_with_a_third_of_the_elements() {
     let (_, uniform, n_uniform) = cornell_error(Settings::default());
     let (_, adaptive, n_adaptive) =
-        cornell_error(Settings { elements: 5000, adaptive: true, hemicube: None, ..Settings::default() });
+        cornell_error(Settings { elements: Some(5000), adaptive: true, hemicube: None, ..Settings::default() });
     assert!(3 * n_adaptive <= n_uniform, "{n_adaptive} adaptive against {n_uniform} uniform elements");
     assert!(adaptive < uniform * 1.02, "adaptive {adaptive} against uniform {uniform}");
 }
@@ -114,7 +127,7 @@ fn the_progressive_solver_matches_the_reference_solver() {
     let scene = load_slice(hemirad::DEFAULT_SCENE, &NoExternal, "cornell.gltf", &ImportLimits::default()).unwrap();
     let mut reference = None;
     for mode in [FormFactors::Hybrid, FormFactors::Hemicube, FormFactors::Raycast] {
-        let settings = Settings { elements: 2000, form_factors: mode, ..Settings::default() };
+        let settings = Settings { elements: Some(2000), form_factors: mode, ..Settings::default() };
         let prepared = pipeline::prepare(scene.clone(), &settings, &Caps::default(), 0.0, &CancelToken::new()).unwrap();
         let solved = pipeline::solve(&prepared, &CancelToken::new(), &mut Quiet);
         let mesh = &solved.model.mesh;
@@ -139,5 +152,49 @@ fn the_progressive_solver_matches_the_reference_solver() {
             FormFactors::Raycast => 0.009,
         };
         assert!(error < bound, "{mode:?}: element error {error}");
+    }
+}
+
+/// Error against time over a grid of uniform meshes and hemicube resolutions (the data behind the
+/// time-budget planner's choices).
+#[test]
+#[ignore = "a measurement: run with --release -- --ignored --nocapture"]
+fn error_against_time_over_meshes_and_resolutions() {
+    println!("| elements | hemicube | shots | meshing + solve | off the light |");
+    for n in [1000, 1500, 2500, 4000, 6000, 9000, 14000, 20000, 30000] {
+        for r in [32, 48, 64, 96, 128] {
+            let row = cornell_row(Settings { elements: Some(n), hemicube: Some(r), ..Settings::default() });
+            println!(
+                "| {} | {r} | {} | {:.3} s | {:.2} % |",
+                row.elements,
+                row.shots,
+                row.seconds,
+                100.0 * row.off_light
+            );
+        }
+    }
+}
+
+/// The error a time limit buys on the Cornell box, the mesh planned for it and the time it took
+/// (planning, meshing and solving).
+#[test]
+#[ignore = "a measurement: run with --release -- --ignored --nocapture"]
+fn time_budget_table() {
+    println!("| time limit | elements | hemicube | shots | stop | taken | off the light |");
+    for t in [0.3, 1.0, 3.0, 10.0] {
+        // Planned for the time, and (as before there was a plan) the default mesh cut short.
+        for elements in [None, Some(hemirad::settings::DEFAULT_ELEMENTS)] {
+            let r = cornell_row(Settings { time_limit: Some(t), elements, ..Settings::default() });
+            let how = if elements.is_some() { " (default mesh)" } else { "" };
+            println!(
+                "| {t} s{how} | {} | {} | {} | {} | {:.2} s | {:.2} % |",
+                r.elements,
+                r.hemicube,
+                r.shots,
+                r.stop,
+                r.seconds,
+                100.0 * r.off_light
+            );
+        }
     }
 }

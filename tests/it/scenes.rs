@@ -13,7 +13,7 @@ fn every_real_scene_solves_and_renders() {
     assert_eq!(files.len(), SCENE_FILES, "{files:?}");
     // Small settings: this checks every file end to end, not image quality.
     let settings = Settings {
-        elements: 1500,
+        elements: Some(1500),
         hemicube: Some(16),
         width: Some(40),
         height: Some(30),

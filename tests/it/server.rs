@@ -1082,6 +1082,38 @@ fn the_documents_example_submission_is_accepted_and_converges() {
     assert_eq!(done["settings"]["elements"], example["settings"]["elements"], "{done}");
 }
 
+/// A job's `time_limit` without an element budget plans the mesh at submission: the job's settings
+/// carry the choice (so a restarted or remote worker meshes it the same way) and its report says
+/// how it was made. A job with no time limit gets the server's as a cut, with the default mesh,
+/// and a server whose caps are below the defaults gives its caps instead of refusing.
+#[test]
+fn a_time_limit_plans_the_mesh_at_submission_and_the_job_keeps_the_choice() {
+    let mut config = test_config();
+    config.caps.max_elements = 5000;
+    config.caps.max_hemicube = 64;
+    let s = TestServer::start(config);
+    let id = submit_cornell(&s, "time_limit=0.5&width=32&height=24");
+    // Converged, or stopped by the limit on a machine slower than the pilot saw.
+    let done = wait_for(&s, &id, "finished", |j| j["finished_at"].is_string());
+    assert!(["converged", "stopped"].contains(&done["state"].as_str().unwrap()), "{done}");
+    let report = get(&s.url(&format!("/v1/jobs/{id}/report.json"))).json();
+    conforms("Report", &report);
+    let plan = &report["budget"];
+    assert_eq!(plan["time_limit"], 0.5, "{report}");
+    assert_eq!(done["settings"]["elements"], plan["elements"], "{done}");
+    assert_eq!(done["settings"]["hemicube"], plan["hemicube"], "{done}");
+    assert!(plan["elements"].as_u64().unwrap() <= 5000 && plan["hemicube"].as_u64().unwrap() <= 64, "{plan}");
+    // Without a time limit: the default mesh at the server's caps, and the server's limit as a cut.
+    let other = submit(&s, "width=32&height=24&max_shots=50", "model/gltf+json", hemirad::DEFAULT_SCENE);
+    assert_eq!(
+        (other["settings"]["elements"].as_u64(), other["settings"]["hemicube"].as_u64()),
+        (Some(5000), Some(64))
+    );
+    let id = other["id"].as_str().unwrap();
+    wait_state(&s, id, "stopped");
+    assert!(get(&s.url(&format!("/v1/jobs/{id}/report.json"))).json()["budget"].is_null());
+}
+
 #[test]
 fn the_validator_catches_what_the_schemas_forbid() {
     // So that `conforms` passing means something.
