@@ -29,7 +29,8 @@ paths:
         buffers as `data:` URIs), or `multipart/form-data` with a part named `scene` (the
         `.gltf` or `.glb`), file parts that it refers to by relative URI (matched by each part's
         `filename`, which may contain `/`), and an optional `settings` part of JSON (the same
-        fields as the query parameters; query parameters win). URIs resolve only to parts of the
+        fields as the query parameters, each checked even where a query parameter replaces it; a
+        setting left to its default is left out, not `null`). URIs resolve only to parts of the
         same upload: absolute paths, `..`, `file:`, `http:` and every scheme but `data:` are
         refused with 422. Jobs without `time_limit` get the server's solve limit.
       parameters:
@@ -654,6 +655,7 @@ components:
           type: integer
           minimum: 2
           maximum: 1024
+          multipleOf: 2
           description: 'Hemicube resolution, pixels along the top face (even); default 128, with adaptive 256.'
         threshold:
           type: number
@@ -775,6 +777,7 @@ components:
           type: [integer, 'null']
           minimum: 2
           maximum: 1024
+          multipleOf: 2
           description: 'Hemicube resolution, pixels along the top face (even); default 128, with adaptive 256.'
         threshold:
           type: number
@@ -890,6 +893,7 @@ components:
               maximum: {type: number}
               exclusiveMinimum: {type: number}
               exclusiveMaximum: {type: number}
+              multipleOf: {type: integer, exclusiveMinimum: 0}
             additionalProperties: false
         additionalProperties: {type: boolean, const: false}
       additionalProperties: false

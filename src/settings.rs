@@ -229,22 +229,25 @@ pub struct Bounds {
     pub max: f64,
     /// Whether the ends themselves are excluded.
     pub exclusive: bool,
+    /// The step the value must be a whole multiple of, if any.
+    pub multiple_of: Option<u64>,
 }
 
 impl Settings {
     /// The range of every numeric setting under `caps` (what [`Settings::validate`] checks and
     /// what the API documents).
     pub fn bounds(caps: &Caps) -> Vec<Bounds> {
-        let b = |name, min, max| Bounds { name, min, max, exclusive: false };
+        let b = |name, min, max| Bounds { name, min, max, exclusive: false, multiple_of: None };
         vec![
             b("width", 1.0, caps.max_width as f64),
             b("height", 1.0, caps.max_height as f64),
             b("elements", 1.0, caps.max_elements as f64),
             b("patch_elements", 1.0, MAX_PATCH_ELEMENTS as f64),
-            b("hemicube", 2.0, caps.max_hemicube as f64),
-            Bounds { name: "threshold", min: 0.0, max: 1.0, exclusive: true },
+            // Even: a side face is half a face high.
+            Bounds { multiple_of: Some(2), ..b("hemicube", 2.0, caps.max_hemicube as f64) },
+            Bounds { name: "threshold", min: 0.0, max: 1.0, exclusive: true, multiple_of: None },
             b("max_shots", 0.0, u64::MAX as f64),
-            Bounds { name: "time_limit", min: 0.0, max: 1e9, exclusive: true },
+            Bounds { name: "time_limit", min: 0.0, max: 1e9, exclusive: true, multiple_of: None },
             b("camera", 0.0, u32::MAX as f64),
             b("supersample", 1.0, caps.max_supersample as f64),
             b("seed", 0.0, u64::MAX as f64),
@@ -287,12 +290,11 @@ impl Settings {
                 let (open, close) = if bound.exclusive { ("(", ")") } else { ("[", "]") };
                 return Err(bad(bound.name, format!("{v} is outside {open}{}, {}{close}", bound.min, bound.max)));
             }
-        }
-        if !self.hemicube_resolution().is_multiple_of(2) {
-            return Err(bad(
-                "hemicube",
-                format!("{} must be even (side faces are half a face high)", self.hemicube_resolution()),
-            ));
+            if let Some(m) = bound.multiple_of {
+                if (v / m as f64).fract() != 0.0 {
+                    return Err(bad(bound.name, format!("{v} must be a multiple of {m}")));
+                }
+            }
         }
         if let SkyChoice::Given(sky) = self.sky {
             sky.check().map_err(|e| bad("sky", e))?;
@@ -393,12 +395,15 @@ impl Settings {
     }
 
     /// The `name=value` pairs of a JSON object of settings (the multipart `settings` part): numbers,
-    /// booleans and strings as their text; `null` as not given.
+    /// booleans and strings as their text. `null` is refused, as the API's `SettingsInput` says: a
+    /// setting left to its default is left out.
     pub fn json_pairs(object: &serde_json::Map<String, serde_json::Value>) -> Result<Vec<(&str, String)>, String> {
         let mut out = Vec::new();
         for (k, v) in object {
             let text = match v {
-                serde_json::Value::Null => continue,
+                serde_json::Value::Null => {
+                    return Err(format!("{k}: null is not a value (leave the field out for its default)"))
+                }
                 serde_json::Value::Bool(b) => b.to_string(),
                 serde_json::Value::Number(n) => n.to_string(),
                 serde_json::Value::String(s) => s.clone(),
@@ -541,6 +546,16 @@ mod tests {
             }
         }
         assert_eq!(<Cli as clap::Parser>::try_parse_from(&args).unwrap().s, s);
+    }
+
+    #[test]
+    fn a_number_just_inside_a_bound_stays_inside_it() {
+        // The largest double below the time limit's exclusive bound of 1e9, as JSON writes it.
+        let part = serde_json::from_str::<serde_json::Value>(r#"{"time_limit": 999999999.9999999}"#).unwrap();
+        let pairs = Settings::json_pairs(part.as_object().unwrap()).unwrap();
+        let s = Settings::from_pairs(pairs).unwrap();
+        assert!(s.time_limit.unwrap() < 1e9);
+        s.validate(&Caps::default()).unwrap();
     }
 
     #[test]

@@ -143,7 +143,7 @@ function fieldFor(name, p) {
     if (p.type === 'integer' || p.type === 'number') {
       input.type = 'number';
       input.inputMode = p.type === 'integer' ? 'numeric' : 'decimal';
-      input.step = p.type === 'integer' ? '1' : 'any';
+      input.step = p.multipleOf ? String(p.multipleOf) : p.type === 'integer' ? '1' : 'any';
       const { lo, hi } = boundsOf(p);
       if (lo !== undefined) input.min = String(lo);
       if (hi !== undefined) input.max = String(hi);

@@ -19,7 +19,7 @@ use super::Shared;
 use crate::cancel::CancelToken;
 use crate::output::Format;
 use crate::pipeline::Prepared;
-use crate::settings::{Caps, Settings};
+use crate::settings::{Caps, Settings, SettingsError};
 use axum::body::{Body, Bytes};
 use axum::extract::{DefaultBodyLimit, FromRequestParts, MatchedPath, Path, Query, RawQuery, Request, State};
 use axum::http::request::Parts;
@@ -81,6 +81,9 @@ pub fn openapi_document(caps: &Caps) -> Result<String, String> {
             let range = doc.pointer_mut(&at).and_then(serde_json::Value::as_object_mut).ok_or(format!("no {at}"))?;
             range.insert(lo.into(), json_number(b.min));
             range.insert(hi.into(), json_number(b.max));
+            if let Some(m) = b.multiple_of {
+                range.insert("multipleOf".into(), m.into());
+            }
         }
     }
     serde_norway::to_string(&doc).map_err(|e| e.to_string())
@@ -279,7 +282,15 @@ async fn submit(State(st): State<Shared>, req: Request) -> Result<Response, ApiE
     if !dry_run {
         admit_job(&st)?;
     }
-    let given = up.settings.take().unwrap_or_default().then(from_query);
+    let part = up.settings.take().unwrap_or_default();
+    // The settings part is checked on its own too: a bad value there is refused even where a query
+    // parameter of the same name replaces it.
+    let in_part = |reason: String| format!("{reason} (in the settings part)");
+    part.parse()
+        .map_err(|e| ApiError::Unprocessable(format!("invalid settings: {}", in_part(e))))?
+        .validate(&st.config.caps)
+        .map_err(|e| SettingsError { name: e.name, reason: in_part(e.reason) })?;
+    let given = part.then(from_query);
     let parsed = given.parse().map_err(|e| ApiError::Unprocessable(format!("invalid settings: {e}")))?;
     let settings = wire::within_limits(parsed, &st.config.caps, st.config.max_solve_time)?;
     let (fingerprint, source) = (up.fingerprint, up.source());

@@ -224,10 +224,6 @@ async fn read_multipart(
                 let s = GivenSettings::from_json(&bytes).map_err(|e| {
                     ApiError::Unprocessable(format!("the settings part is not valid settings JSON: {e}"))
                 })?;
-                // Checked on its own too: a bad value here is refused even where a query
-                // parameter of the same name would replace it.
-                s.parse()
-                    .map_err(|e| ApiError::Unprocessable(format!("invalid settings in the settings part: {e}")))?;
                 settings = Some(s);
             }
             "scene" => {

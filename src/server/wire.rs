@@ -117,6 +117,9 @@ impl SettingsSchema {
                         if b.exclusive { ("exclusiveMinimum", "exclusiveMaximum") } else { ("minimum", "maximum") };
                     p.insert(lo.into(), bound_value(b.min, integer));
                     p.insert(hi.into(), bound_value(b.max, integer));
+                    if let Some(m) = b.multiple_of {
+                        p.insert("multipleOf".into(), m.into());
+                    }
                 }
                 let mut default = d.default;
                 if d.name == "time_limit" {

@@ -424,6 +424,13 @@ pub fn check(doc: &Value, schema: &Value, v: &Value, at: &str) -> Result<(), Str
                     }
                 }
             }
+            "multipleOf" => {
+                if let (Some(x), Some(m)) = (v.as_f64(), s.as_f64()) {
+                    if (x / m).fract() != 0.0 {
+                        return Err(format!("{at}: {x} is not a multiple of {m}"));
+                    }
+                }
+            }
             "minLength" | "maxLength" => {
                 if let (Some(x), Some(b)) = (v.as_str(), s.as_u64()) {
                     let n = x.chars().count() as u64;
@@ -729,6 +736,21 @@ fn hostile_and_broken_uploads_get_problems_while_a_job_carries_on() {
         ("settings", None, "application/json", br#"{"width": "wide"}"#),
     ]);
     let p = post(&format!("{url}&width=64"), &multipart_type(), &body).problem(422, "unprocessable");
+    assert!(p["detail"].as_str().unwrap().contains("settings part"), "{p}");
+    // `null` is not a value there either (the document's SettingsInput has none).
+    let body = multipart(&[
+        ("scene", Some("s.gltf"), "model/gltf+json", hemirad::DEFAULT_SCENE),
+        ("settings", None, "application/json", br#"{"width": null}"#),
+    ]);
+    let p = post(&format!("{url}&width=64"), &multipart_type(), &body).problem(422, "unprocessable");
+    assert!(p["detail"].as_str().unwrap().contains("null"), "{p}");
+    // Nor a value out of range.
+    let body = multipart(&[
+        ("scene", Some("s.gltf"), "model/gltf+json", hemirad::DEFAULT_SCENE),
+        ("settings", None, "application/json", br#"{"width": 0}"#),
+    ]);
+    let p = post(&format!("{url}&width=64"), &multipart_type(), &body).problem(422, "invalid-setting");
+    assert_eq!(p["setting"], "width", "{p}");
     assert!(p["detail"].as_str().unwrap().contains("settings part"), "{p}");
 
     // Size and media type.
@@ -1131,4 +1153,7 @@ fn the_validator_catches_what_the_schemas_forbid() {
     assert!(check(&doc, s, &missing, "p").is_err());
     let job = &doc["components"]["schemas"]["State"];
     assert!(check(&doc, job, &json!("exploded"), "s").is_err());
+    let hemicube = &doc["components"]["schemas"]["SettingsInput"]["properties"]["hemicube"];
+    assert!(check(&doc, hemicube, &json!(64), "h").is_ok());
+    assert!(check(&doc, hemicube, &json!(63), "h").is_err(), "the hemicube's side faces are half a face high");
 }

@@ -69,6 +69,7 @@ fn the_api_document_describes_the_declared_settings() {
             let (lo, hi) = if b.exclusive { ("exclusiveMinimum", "exclusiveMaximum") } else { ("minimum", "maximum") };
             assert_eq!(schema[lo].as_f64(), Some(b.min), "{lo} of {}", b.name);
             assert_eq!(schema[hi].as_f64(), Some(b.max), "{hi} of {}", b.name);
+            assert_eq!(schema["multipleOf"].as_u64(), b.multiple_of, "multipleOf of {}", b.name);
         }
     }
     for name in ["tonemap", "form_factors", "bake"] {
