@@ -39,6 +39,9 @@ pub const PILOT_ELEMENTS: usize = 500;
 /// 0.03–0.06 s on the Cornell box). A pilot cut short extrapolates its shot count; one that could
 /// not finish a shot plans the coarsest mesh.
 pub const PILOT_SHARE: f64 = 0.25;
+/// Longest pilot solve, seconds, whatever the limit: the server plans while the submission waits
+/// for its answer.
+pub const MAX_PILOT_SECONDS: f64 = 2.0;
 /// Fraction of what is left of the time limit that the plan fills. The prediction runs high (the
 /// pilot's shots each carry more of the light, so more of them render at double resolution): on
 /// the Cornell box the chosen mesh took 55–90 % of its prediction, which is the margin; a plan
@@ -174,8 +177,8 @@ pub fn plan(
     let elements = model.mesh.elements.len();
     let hemicube = hemicube_for(elements, caps.max_hemicube);
     let mut solver_settings = Settings { hemicube: Some(hemicube), ..settings.clone() }.solver();
-    let pilot_limit = (time_limit * PILOT_SHARE - mesh_seconds).max(0.0);
-    solver_settings.time_limit = Some(Duration::from_secs_f64(pilot_limit.min(1e9)));
+    let pilot_limit = (time_limit * PILOT_SHARE - mesh_seconds).clamp(0.0, MAX_PILOT_SECONDS);
+    solver_settings.time_limit = Some(Duration::from_secs_f64(pilot_limit));
     let threshold = solver_settings.threshold;
     let solve_started = Instant::now();
     let mut solver = Solver::new(&model, solver_settings);

@@ -292,7 +292,8 @@ impl Settings {
             }
             if let Some(m) = bound.multiple_of {
                 if (v / m as f64).fract() != 0.0 {
-                    return Err(bad(bound.name, format!("{v} must be a multiple of {m}")));
+                    let step = if m == 2 { "even".to_owned() } else { format!("a multiple of {m}") };
+                    return Err(bad(bound.name, format!("{v} must be {step}")));
                 }
             }
         }
