@@ -19,9 +19,8 @@
 //! its resolution R₀, and [`KNEE`] (R_K) the resolution at which a shot's pixel work equals the
 //! rest of it (its row, the near field, the bookkeeping). The resolution follows the mesh,
 //! `R(N) ≈ 0.75 √N` ([`hemicube_for`]), the pairing on the frontier of error against time for
-//! the Cornell box (README, "Time budgets"). The solve that
-//! follows still stops at the deadline if the prediction was short, so a wrong guess costs
-//! accuracy, never the time limit.
+//! the Cornell box (README, "Time budgets"). The solve that follows still stops at the deadline
+//! if the prediction was short, so a wrong guess costs accuracy, never the time limit.
 
 use crate::cancel::{CancelToken, Interrupted};
 use crate::mesh::MeshSettings;
@@ -35,17 +34,17 @@ use std::time::{Duration, Instant};
 /// Element budget of the pilot mesh: enough patches for the scene's inter-reflection to show in
 /// the shot count, few enough that the pilot costs a small part of a short budget.
 pub const PILOT_ELEMENTS: usize = 500;
-/// Most of the time limit the pilot may take (it takes far less where the budget fits the scene:
-/// 0.03–0.06 s on the Cornell box). A pilot cut short extrapolates its shot count; one that could
-/// not finish a shot plans the coarsest mesh.
+/// Most of the time limit the pilot may take (it takes far less where the budget fits the scene).
+/// A pilot cut short extrapolates its shot count; one that could not finish a shot plans the
+/// coarsest mesh.
 pub const PILOT_SHARE: f64 = 0.25;
 /// Longest pilot solve, seconds, whatever the limit: the server plans while the submission waits
 /// for its answer.
 pub const MAX_PILOT_SECONDS: f64 = 2.0;
 /// Fraction of what is left of the time limit that the plan fills. The prediction runs high (the
-/// pilot's shots each carry more of the light, so more of them render at double resolution): on
-/// the Cornell box the chosen mesh took 55–90 % of its prediction, which is the margin; a plan
-/// that overruns ends on the ambient estimate of its last few shots' light.
+/// pilot's shots each carry more of the light, so more of them render at double resolution), and
+/// that is the margin (README, "Time budgets", has the measured ratio); a plan that overruns ends
+/// on the ambient estimate of its last few shots' light.
 pub const SAFETY: f64 = 1.0;
 /// Hemicube resolution at which a shot's pixel work equals the rest of its cost (fitted to the
 /// Cornell box's shot times at R = 32…128 on two cores).
@@ -201,6 +200,7 @@ pub fn plan(
     let (elements, hemicube, predicted_seconds) = pilot.choose(SAFETY * left, caps);
     if elements <= pilot.elements {
         model.lights = scene.lights.clone();
+        let predicted_seconds = pilot.predict(pilot.elements, pilot.hemicube);
         let plan = Plan { time_limit, elements: mesh.max_elements, hemicube: pilot.hemicube, predicted_seconds, pilot };
         return Ok((plan, Some(model)));
     }
