@@ -240,7 +240,15 @@ fn run(args: BenchArgs) -> Result<()> {
         _ => None,
     };
 
-    let table = format_table(&rows, &scale_rows, time_exp, mem_exp, pt);
+    // What a time limit buys when it plans the mesh (README, "Time budgets").
+    let budgets: Vec<String> = match &traced {
+        Some(t) => BUDGETS.iter().map(|&limit| budget_line(&cornell, limit, t)).collect(),
+        None => Vec::new(),
+    };
+    let mut table = format_table(&rows, &scale_rows, time_exp, mem_exp, pt);
+    for line in &budgets {
+        let _ = writeln!(table, "{line}");
+    }
     print!("{table}");
     std::fs::write(args.out.join("bench.txt"), &table)?;
     std::fs::write(args.out.join("bench.csv"), csv(&rows, &scale_rows))?;
@@ -251,6 +259,32 @@ fn run(args: BenchArgs) -> Result<()> {
         args.out.join("bench.txt").display()
     );
     Ok(())
+}
+
+/// The time limits the bench plans the Cornell box for.
+const BUDGETS: [f64; 3] = [0.3, 1.0, 3.0];
+
+/// One time limit on the Cornell box at the reference's size, planned by the limit: the mesh and
+/// resolution chosen, how the solve ended, the time planning, meshing and solving took, and the
+/// error off the light.
+fn budget_line(scene: &Scene, limit: f64, traced: &PathTraced) -> String {
+    let settings = Settings { width: Some(256), height: Some(256), time_limit: Some(limit), ..Settings::default() };
+    let started = Instant::now();
+    let prepared = match pipeline::prepare(scene.clone(), &settings, &Caps::default(), 0.0, &CancelToken::new()) {
+        Ok(p) => p,
+        Err(e) => return format!("time limit {limit} s: {e}"),
+    };
+    let solved = pipeline::solve(&prepared, &CancelToken::new(), &mut hemirad::solver::Quiet);
+    let taken = started.elapsed().as_secs_f64();
+    let image = prepared.render(&solved.model, &solved.display, None);
+    let error = relative_l2(&image, &traced.image, Some(&traced.unlit)).ok();
+    format!(
+        "time limit {limit} s: {} elements, hemicube {}, {} after {taken:.2} s, {} off the light",
+        solved.model.mesh.elements.len(),
+        prepared.settings.hemicube_resolution(),
+        solved.solution.stop.as_str(),
+        error.map_or_else(|| "no error (the images differ in size)".to_owned(), |e| format!("{:.2} %", 100.0 * e))
+    )
 }
 
 fn rows_for(
