@@ -150,7 +150,7 @@ pub fn refine(
 ) -> Refined {
     let budget = settings.element_budget();
     // Patches split as they grow, so they stay the size they started at (in elements).
-    let uniform = MeshSettings { elements_per_patch: settings.patch_elements, ..MeshSettings::new(budget) };
+    let uniform = settings.uniform_mesh();
     let patch_cap = adapt.start(&uniform).elements_per_patch;
     let mut current = start.clone();
     let mut stats = AdaptiveStats { initial_elements: current.mesh.elements.len(), ..AdaptiveStats::default() };

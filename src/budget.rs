@@ -23,7 +23,6 @@
 //! if the prediction was short, so a wrong guess costs accuracy, never the time limit.
 
 use crate::cancel::{CancelToken, Interrupted};
-use crate::mesh::MeshSettings;
 use crate::model::Model;
 use crate::scene::Scene;
 use crate::settings::{Caps, Settings};
@@ -41,11 +40,6 @@ pub const PILOT_SHARE: f64 = 0.25;
 /// Longest pilot solve, seconds, whatever the limit: the server plans while the submission waits
 /// for its answer.
 pub const MAX_PILOT_SECONDS: f64 = 2.0;
-/// Fraction of what is left of the time limit that the plan fills. The prediction runs high (the
-/// pilot's shots each carry more of the light, so more of them render at double resolution), and
-/// that is the margin (README, "Time budgets", has the measured ratio); a plan that overruns ends
-/// on the ambient estimate of its last few shots' light.
-pub const SAFETY: f64 = 1.0;
 /// Hemicube resolution at which a shot's pixel work equals the rest of its cost (fitted to the
 /// Cornell box's shot times at R = 32…128 on two cores).
 pub const KNEE: f64 = 110.0;
@@ -166,10 +160,10 @@ pub fn plan(
     let time_limit = settings.time_limit.unwrap_or(f64::INFINITY);
     let started = Instant::now();
     let interrupted = || cancel.is_cancelled();
-    let mesh = MeshSettings {
-        elements_per_patch: settings.patch_elements,
-        ..MeshSettings::new(PILOT_ELEMENTS.min(caps.max_elements))
-    };
+    // Meshed as the job would be at the pilot's budget, so that a plan kept at that budget can
+    // keep this model.
+    let pilot_budget = PILOT_ELEMENTS.min(caps.max_elements);
+    let mesh = Settings { elements: Some(pilot_budget), ..settings.clone() }.uniform_mesh();
     let mut model = Model::build(scene, &mesh, &interrupted)?;
     light(&mut model);
     let mesh_seconds = started.elapsed().as_secs_f64();
@@ -197,11 +191,15 @@ pub fn plan(
     };
     drop(solver);
     let left = (time_limit - started.elapsed().as_secs_f64()).max(0.0);
-    let (elements, hemicube, predicted_seconds) = pilot.choose(SAFETY * left, caps);
+    // The plan fills all that is left: the prediction runs high (the pilot's shots each carry more
+    // of the light, so more of them render at double resolution), and that is the margin (README,
+    // "Time budgets", has the measured ratio); a plan that overruns ends on the ambient estimate
+    // of its last few shots' light.
+    let (elements, hemicube, predicted_seconds) = pilot.choose(left, caps);
     if elements <= pilot.elements {
         model.lights = scene.lights.clone();
         let predicted_seconds = pilot.predict(pilot.elements, pilot.hemicube);
-        let plan = Plan { time_limit, elements: mesh.max_elements, hemicube: pilot.hemicube, predicted_seconds, pilot };
+        let plan = Plan { time_limit, elements: pilot_budget, hemicube: pilot.hemicube, predicted_seconds, pilot };
         return Ok((plan, Some(model)));
     }
     Ok((Plan { time_limit, elements, hemicube, predicted_seconds, pilot }, None))

@@ -179,8 +179,7 @@ fn light_the_sky(model: &mut Model, sky: SkyChoice) -> Option<String> {
 
 /// How the settings mesh: the uniform mesh of the budget, or adaptive meshing's starting mesh.
 fn mesh_settings(settings: &Settings) -> MeshSettings {
-    let uniform =
-        MeshSettings { elements_per_patch: settings.patch_elements, ..MeshSettings::new(settings.element_budget()) };
+    let uniform = settings.uniform_mesh();
     if settings.adaptive {
         AdaptiveSettings::default().start(&uniform)
     } else {

@@ -313,6 +313,14 @@ impl Settings {
         self.elements.unwrap_or(DEFAULT_ELEMENTS)
     }
 
+    /// The uniform mesh of the element budget in force, with this job's patch size.
+    pub fn uniform_mesh(&self) -> crate::mesh::MeshSettings {
+        crate::mesh::MeshSettings {
+            elements_per_patch: self.patch_elements,
+            ..crate::mesh::MeshSettings::new(self.element_budget())
+        }
+    }
+
     /// Whether the mesh and the hemicube resolution are left to the time budget
     /// ([`crate::budget::plan`]): a time limit, uniform meshing, and neither chosen by hand.
     pub fn plans_for_time(&self) -> bool {
