@@ -1,5 +1,5 @@
 //! The default and the adaptive settings against a converged path-traced image of the same scene and camera
-//! (`tests/pathtrace/`: Mitsuba 3, 16 384 samples per pixel, box-filtered pixels), and the element
+//! (`tests/pathtrace/`: Mitsuba 3, 131 072 samples per pixel, box-filtered pixels), and the element
 //! radiosity against the independent reference solver.
 
 use hemirad::cancel::CancelToken;
@@ -98,10 +98,10 @@ fn readme_accuracy_table() {
 fn default_settings_are_close_to_the_path_tracer() {
     let (all, off_light, _) = cornell_error(Settings::default());
     // Measured: `cargo test --release --test it readme_accuracy_table -- --ignored --nocapture`.
-    // The accuracy target is 2 %, and off the light the bound keeps what the linear
-    // reconstruction and the strong shots won (1.78 % without them).
-    assert!(all < 0.02, "all pixels: {all}");
-    assert!(off_light < 0.016, "pixels not seeing the light: {off_light}");
+    // The accuracy target is 2 %; off the light the bound sits just above what seeds 0–2 measure
+    // (README, accuracy), so a change that loses a tenth of a point fails here.
+    assert!(all < 0.018, "all pixels: {all}");
+    assert!(off_light < 0.014, "pixels not seeing the light: {off_light}");
 }
 
 /// Adaptive meshing reaches the uniform default mesh's error off the light with at least three
