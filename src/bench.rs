@@ -269,9 +269,11 @@ pub fn run(case: &Case, scene: &Scene) -> Run {
         weak_shot: crate::solver::DEFAULT_WEAK_SHOT,
         ..SolverSettings::default()
     };
+    // The solver's set-up (its hemicube tables, the near-field index) is part of the solve's time.
+    let start = Instant::now();
     let mut solver = Solver::new(&model, settings);
     let marks: Vec<f64> = CHECKPOINTS.iter().copied().filter(|&m| m > case.threshold * (1.0 + 1e-9)).collect();
-    let mut rec = Recorder { marks, next: 0, start: Instant::now(), out: Vec::new() };
+    let mut rec = Recorder { marks, next: 0, start, out: Vec::new() };
     solver.run(&CancelToken::new(), &mut rec);
     let solve_seconds = rec.start.elapsed().as_secs_f64();
     let p = solver.progress();
@@ -360,6 +362,29 @@ pub fn analytic_errors(scene: CaseScene, mesh: &Mesh, b: &[Radiosity]) -> Errors
     }
 }
 
+/// A state some run passed through: what it had cost so far (meshing + solving, seconds) and how
+/// far it was from the answer.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Reached {
+    pub seconds: f64,
+    pub error: f64,
+    pub elements: usize,
+    pub hemicube: usize,
+    pub unshot: f64,
+}
+
+/// The frontier of error against time: for each target error, the quickest state at or below it
+/// (`None` where no state got there). Every state counts, not only the runs' last ones, since a run
+/// cut short at that moment would have shown it.
+pub fn time_to_errors(states: &[Reached], targets: &[f64]) -> Vec<Option<Reached>> {
+    targets
+        .iter()
+        .map(|&target| {
+            states.iter().filter(|s| s.error <= target).min_by(|a, b| a.seconds.total_cmp(&b.seconds)).copied()
+        })
+        .collect()
+}
+
 /// Least-squares slope of log y against log x: the exponent `k` in `y ∝ x^k`.
 pub fn fitted_exponent(points: &[(f64, f64)]) -> Option<f64> {
     let pts: Vec<(f64, f64)> =
@@ -378,6 +403,16 @@ pub fn fitted_exponent(points: &[(f64, f64)]) -> Option<f64> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_frontier_takes_the_quickest_state_at_or_below_each_error() {
+        let at = |seconds, error| Reached { seconds, error, elements: 1, hemicube: 2, unshot: 0.1 };
+        // A slow run that ends best, a fast one that stops early, and a slow state that is beaten.
+        let states = [at(5.0, 0.009), at(3.0, 0.02), at(0.5, 0.05), at(1.0, 0.019), at(2.0, 0.015)];
+        let got: Vec<Option<f64>> =
+            time_to_errors(&states, &[0.05, 0.02, 0.015, 0.01, 0.005]).iter().map(|r| r.map(|r| r.seconds)).collect();
+        assert_eq!(got, [Some(0.5), Some(1.0), Some(2.0), Some(5.0), None]);
+    }
 
     #[test]
     fn exponent_of_a_power_law() {

@@ -8,7 +8,7 @@
 
 use anyhow::{Context, Result};
 use clap::Parser;
-use hemirad::bench::{self, analytic_errors, Case, CaseScene, Errors, Run};
+use hemirad::bench::{self, analytic_errors, Case, CaseScene, Errors, Reached, Run};
 use hemirad::cancel::CancelToken;
 use hemirad::color::Rgb;
 use hemirad::formfactor::FormFactors;
@@ -73,6 +73,10 @@ struct BenchArgs {
     /// where its LLVM JIT does not).
     #[arg(long, default_value = "llvm_ad_rgb")]
     path_tracer_variant: String,
+    /// Samples per pixel of the timed path-traced render: enough that its start-up (the LLVM
+    /// variant compiles its kernels) is a small part of the time.
+    #[arg(long, default_value_t = 256)]
+    path_tracer_spp: u32,
 }
 
 /// One line of results: a run's state at one checkpoint.
@@ -94,13 +98,20 @@ struct Row {
 struct PathTraced {
     image: LinearImage,
     unlit: Vec<bool>,
+    /// The reference's own Monte Carlo noise off the light (relative L2, from its `.json`): it adds
+    /// in quadrature to every image error measured against it.
+    noise: Option<f64>,
 }
 
 fn load_reference_images(dir: &Path) -> Option<PathTraced> {
     let read = |n: &str| std::fs::read(dir.join(n)).ok().and_then(|b| decode_exr(&b).ok());
     let image = read("cornell_256.exr")?;
     let unlit = unlit_pixels(&read("cornell_256_mask.exr")?);
-    Some(PathTraced { image, unlit })
+    let noise = std::fs::read(dir.join("cornell_256.json"))
+        .ok()
+        .and_then(|b| serde_json::from_slice::<serde_json::Value>(&b).ok())
+        .and_then(|v| v["noise_rel_l2_full_spp_unlit"].as_f64());
+    Some(PathTraced { image, unlit, noise })
 }
 
 fn plan(quick: bool) -> (Vec<Case>, Vec<usize>, u64) {
@@ -234,9 +245,9 @@ fn run(args: BenchArgs) -> Result<()> {
     let mem_exp = bench::fitted_exponent(&scale_rows.iter().map(|&(n, _, m)| (n as f64, m as f64)).collect::<Vec<_>>());
 
     let pt = match (&args.path_tracer, &traced) {
-        (Some(py), Some(t)) => {
-            path_tracer_constant(py, &args.path_tracer_variant, t).map_err(|e| eprintln!("path tracer: {e:#}")).ok()
-        }
+        (Some(py), Some(t)) => path_tracer_constant(py, &args.path_tracer_variant, args.path_tracer_spp, t)
+            .map_err(|e| eprintln!("path tracer: {e:#}"))
+            .ok(),
         _ => None,
     };
 
@@ -245,8 +256,12 @@ fn run(args: BenchArgs) -> Result<()> {
         Some(t) => BUDGETS.iter().map(|&limit| budget_line(&cornell, limit, t)).collect(),
         None => Vec::new(),
     };
+    let frontier = match &traced {
+        Some(t) => frontier_lines(&cornell, t, frontier_budgets(args.quick), pt)?,
+        None => Vec::new(),
+    };
     let mut table = format_table(&rows, &scale_rows, time_exp, mem_exp, pt);
-    for line in &budgets {
+    for line in budgets.iter().chain(&frontier) {
         let _ = writeln!(table, "{line}");
     }
     print!("{table}");
@@ -285,6 +300,92 @@ fn budget_line(scene: &Scene, limit: f64, traced: &PathTraced) -> String {
         solved.solution.stop.as_str(),
         error.map_or_else(|| "no error (the images differ in size)".to_owned(), |e| format!("{:.2} %", 100.0 * e))
     )
+}
+
+/// The element budgets of the frontier sweep; each runs at the hemicube resolution a time limit
+/// would plan for it, so the sweep follows the planner's pairing.
+fn frontier_budgets(quick: bool) -> &'static [usize] {
+    if quick {
+        &[1_000, 2_000, 4_000, 8_000, 16_000, 32_000]
+    } else {
+        &[1_000, 1_500, 2_500, 4_000, 6_000, 9_000, 14_000, 20_000, 30_000, 45_000, 80_000]
+    }
+}
+
+/// The errors off the light at which the frontier is read.
+const FRONTIER_ERRORS: [f64; 5] = [0.03, 0.02, 0.015, 0.012, 0.01];
+
+/// Time to reach each of [`FRONTIER_ERRORS`] on the Cornell box at the reference's size: every
+/// checkpoint of a sweep of uniform meshes (meshing + solving, both cores), the quickest at or
+/// below each error, with the path tracer's time for the same error when it was timed (`pt`:
+/// its `e² · t`).
+fn frontier_lines(scene: &Scene, traced: &PathTraced, budgets: &[usize], pt: Option<f64>) -> Result<Vec<String>> {
+    let defaults = Settings::default();
+    let mut states = Vec::new();
+    for &n in budgets {
+        let hemicube = hemirad::budget::hemicube_for(n, Caps::default().max_hemicube);
+        let case = Case {
+            scene: CaseScene::Cornell,
+            elements: n,
+            patch_elements: defaults.patch_elements,
+            hemicube,
+            threshold: 1e-3,
+            max_shots: None,
+            randomize: true,
+            form_factors: FormFactors::Hybrid,
+            overshoot: None,
+        };
+        let r = bench::run(&case, scene);
+        let settings = Settings { width: Some(256), height: Some(256), elements: Some(n), ..defaults.clone() };
+        let prepared = pipeline::prepare(scene.clone(), &settings, &Caps::default(), 0.0, &CancelToken::new())?;
+        let elements = r.model.mesh.elements.len();
+        anyhow::ensure!(
+            prepared.model.mesh.elements.len() == elements,
+            "the bench and the pipeline meshed {n} elements differently"
+        );
+        for c in &r.checkpoints {
+            let image = prepared.render(&r.model, &c.radiosity, None);
+            let error = relative_l2(&image, &traced.image, Some(&traced.unlit))?;
+            states.push(Reached { seconds: c.seconds + r.mesh_seconds, error, elements, hemicube, unshot: c.unshot });
+        }
+        let last = states.last().map_or(0.0, |s| s.error);
+        eprintln!("frontier: {elements} elements, R {hemicube}: {:.2} % at the end", 100.0 * last);
+    }
+    let mut lines = vec![format!(
+        "time to reach an error off the light (Cornell box 256², meshing + solving; quickest checkpoint of {} uniform meshes at R ≈ {} √N):",
+        budgets.len(),
+        hemirad::budget::PIXELS_PER_ROOT
+    )];
+    let best = states.iter().min_by(|a, b| a.error.total_cmp(&b.error));
+    for (target, reached) in FRONTIER_ERRORS.iter().zip(bench::time_to_errors(&states, &FRONTIER_ERRORS)) {
+        let path_tracer = pt.map_or_else(String::new, |c| format!("; path tracer {:.1} s", c / (target * target)));
+        lines.push(match (reached, best) {
+            (Some(s), _) => format!(
+                "  {:>4.1} %: {:.2} s ({} elements, R {}, {:.0e} unshot){path_tracer}",
+                100.0 * target,
+                s.seconds,
+                s.elements,
+                s.hemicube,
+                s.unshot
+            ),
+            (None, Some(b)) => format!(
+                "  {:>4.1} %: not reached (best {:.2} % in {:.2} s, {} elements){path_tracer}",
+                100.0 * target,
+                100.0 * b.error,
+                b.seconds,
+                b.elements
+            ),
+            (None, None) => format!("  {:>4.1} %: not reached", 100.0 * target),
+        });
+    }
+    if let Some(n) = traced.noise {
+        lines.push(format!(
+            "  (the reference's own noise off the light is {:.2} %: an error e here is about √(e² − {:.2}²) % of hemirad's)",
+            100.0 * n,
+            100.0 * n
+        ));
+    }
+    Ok(lines)
 }
 
 fn rows_for(
@@ -344,7 +445,7 @@ fn rows_for(
 
 /// `e² · t` of the path tracer (its error falls as spp^-½, so time ∝ 1/e²), measured on a short
 /// render against the converged reference.
-fn path_tracer_constant(python: &Path, variant: &str, traced: &PathTraced) -> Result<f64> {
+fn path_tracer_constant(python: &Path, variant: &str, spp: u32, traced: &PathTraced) -> Result<f64> {
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
     let dir = tempfile_dir()?;
     let out = dir.join("pt.exr");
@@ -352,18 +453,8 @@ fn path_tracer_constant(python: &Path, variant: &str, traced: &PathTraced) -> Re
     let t = Instant::now();
     let status = std::process::Command::new(python)
         .current_dir(root)
-        .args([
-            "tests/pathtrace/render_reference.py",
-            "scenes/cornell.gltf",
-            "--spp",
-            "64",
-            "--pass-spp",
-            "64",
-            "--mask-spp",
-            "1",
-            "--variant",
-            variant,
-        ])
+        .args(["tests/pathtrace/render_reference.py", "scenes/cornell.gltf", "--mask-spp", "1", "--variant", variant])
+        .args(["--spp", &spp.to_string(), "--pass-spp", &spp.to_string()])
         .arg("--out")
         .arg(&out)
         .arg("--mask")
@@ -380,7 +471,7 @@ fn path_tracer_constant(python: &Path, variant: &str, traced: &PathTraced) -> Re
         .and_then(|b| serde_json::from_slice(&b).ok())
         .unwrap_or_default();
     let seconds = json["render_seconds"].as_f64().unwrap_or(wall);
-    eprintln!("path tracer ({variant}): 64 spp in {seconds:.2} s, {:.2} % error off the light", e * 100.0);
+    eprintln!("path tracer ({variant}): {spp} spp in {seconds:.2} s, {:.2} % error off the light", e * 100.0);
     Ok(e * e * seconds)
 }
 
