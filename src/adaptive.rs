@@ -59,6 +59,7 @@ impl AdaptiveSettings {
             max_elements: ((uniform.max_elements as f64 * self.initial_fraction) as usize).max(1),
             elements_per_patch: ((uniform.elements_per_patch as f64 * self.initial_fraction).round() as usize).max(1),
             contacts: uniform.contacts,
+            shadows: uniform.shadows,
         }
     }
 }

@@ -25,6 +25,7 @@
 //! vertex values along them off.
 
 use super::refine::Tri;
+use super::shadow::{shadow_cuts, Caster, Discontinuity};
 use glam::DVec3;
 use spade::handles::FixedVertexHandle;
 use spade::{ConstrainedDelaunayTriangulation, HasPosition, Point2, Triangulation};
@@ -61,12 +62,17 @@ pub struct ContactStats {
     pub stitched: usize,
     /// Triangles out, in place of the `cut + stitched` in.
     pub pieces: usize,
+    /// Shadow lines of suns and point lights cut along ([`super::shadow`]).
+    pub shadow_lines: usize,
+    /// Lights whose shadows were too costly to find (see [`super::shadow::MAX_TESTS`]).
+    pub shadows_skipped: usize,
 }
 
+/// A triangle's plane: `n · x = d`, `n` unit.
 #[derive(Clone, Copy)]
-struct Plane {
-    n: DVec3,
-    d: f64,
+pub(super) struct Plane {
+    pub n: DVec3,
+    pub d: f64,
 }
 
 /// New points on input edges, by edge, with their parameter from the edge's lower vertex id.
@@ -131,7 +137,8 @@ impl HasPosition for Site {
     }
 }
 
-/// Cuts `tris` along their mutual intersections (see the module docs). New vertices are appended
+/// Cuts `tris` along their mutual intersections (see the module docs) and along the hard shadows
+/// of `casters` ([`super::shadow`]; `two_sided` says which triangles radiate from both sides). New vertices are appended
 /// to `positions`. Gives up (`None`; `positions` may have grown) if more than `limit` triangles
 /// would come out or a triangulation fails.
 pub fn conform(
@@ -139,7 +146,9 @@ pub fn conform(
     tris: &[Tri],
     extent: f64,
     limit: usize,
-) -> Option<(Vec<Tri>, ContactStats)> {
+    casters: &[Caster],
+    two_sided: &dyn Fn(&Tri) -> bool,
+) -> Option<(Vec<Tri>, ContactStats, Vec<Discontinuity>)> {
     let snap = SNAP * extent.max(f64::MIN_POSITIVE);
     let planes: Vec<Plane> = tris
         .iter()
@@ -149,7 +158,9 @@ pub fn conform(
             Plane { n, d: n.dot(p[0]) }
         })
         .collect();
-    let mut cuts: Vec<Vec<[DVec3; 2]>> = vec![Vec::new(); tris.len()];
+    let shadows = shadow_cuts(positions, tris, &planes, casters, two_sided, extent, snap);
+    let mut cuts = shadows.segments;
+    let lines = shadows.lines;
     for (a, b) in candidate_pairs(positions, tris, snap) {
         let (ta, tb) = (&tris[a], &tris[b]);
         let shared = ta.v.iter().filter(|v| tb.v.contains(v)).count();
@@ -168,7 +179,7 @@ pub fn conform(
     let seeds: Vec<bool> =
         cuts.iter().zip(tris).map(|(c, t)| !c.is_empty() || is_sliver(t.v.map(|i| positions[i as usize]))).collect();
     if !seeds.contains(&true) {
-        return Some((tris.to_vec(), ContactStats::default()));
+        return Some((tris.to_vec(), ContactStats::default(), lines));
     }
 
     // Segment ends on an input edge become shared edge points first, so that both triangles of
@@ -183,7 +194,8 @@ pub fn conform(
         .collect();
 
     let region = regions(positions, tris, &planes, &seeds, snap);
-    let mut stats = ContactStats::default();
+    let mut stats =
+        ContactStats { shadow_lines: lines.len(), shadows_skipped: shadows.skipped, ..ContactStats::default() };
     let mut out = Vec::with_capacity(tris.len() + 16 * cuts.iter().filter(|c| !c.is_empty()).count());
     let regions_count = region.iter().filter(|&&r| r != NO_REGION).map(|&r| r as usize + 1).max().unwrap_or(0);
     let mut members: Vec<Vec<usize>> = vec![Vec::new(); regions_count];
@@ -227,7 +239,7 @@ pub fn conform(
             return None;
         }
     }
-    Some((out, stats))
+    Some((out, stats, lines))
 }
 
 /// Most input triangles re-triangulated together around a contact.
@@ -646,10 +658,22 @@ fn cut_of(tri: &[DVec3; 3], plane: Plane, other: &[DVec3; 3], snap: f64) -> Opti
             pts.push(other[i] + (other[j] - other[i]) * (s[i] / (s[i] - s[j])));
         }
     }
-    let (mut a, mut b) = match pts[..] {
+    let (a, b) = match pts[..] {
         [a, b] => (a, b),
         _ => return None,
     };
+    clip_to_triangle(tri, plane, a, b, snap)
+}
+
+/// Segment `ab`, moved onto `tri`'s plane, clipped to `tri`; `None` unless it has length and runs
+/// through the triangle's inside (not along its boundary).
+pub(super) fn clip_to_triangle(
+    tri: &[DVec3; 3],
+    plane: Plane,
+    mut a: DVec3,
+    mut b: DVec3,
+    snap: f64,
+) -> Option<[DVec3; 2]> {
     // Onto the plane exactly, then clipped to the triangle's three inner half-planes.
     a -= plane.n * (plane.n.dot(a) - plane.d);
     b -= plane.n * (plane.n.dot(b) - plane.d);
@@ -753,7 +777,7 @@ mod tests {
     fn a_box_on_a_floor_cuts_the_floor_along_its_footprint() {
         let (mut p, t) = floor_and_box([0.3, 0.2], [0.6, 0.7], 0.4);
         let before: f64 = t.iter().map(|t| area(&p, t)).sum();
-        let (out, stats) = conform(&mut p, &t, 2.0, usize::MAX).expect("within the limit");
+        let (out, stats, _) = conform(&mut p, &t, 2.0, usize::MAX, &[], &|_| false).expect("within the limit");
         // Both floor triangles are cut (the footprint crosses their shared diagonal); the box's sides
         // only touch the floor along their own edges and stay whole.
         assert_eq!(stats.cut, 2, "{stats:?}");
@@ -788,7 +812,7 @@ mod tests {
         // A vertical plate at x = 0.45 reaching from below the floor to above it, inside it in z.
         quad(&mut p, [d(0.45, -0.3, 0.2), d(0.45, -0.3, 0.8), d(0.45, 0.5, 0.8), d(0.45, 0.5, 0.2)], 1, &mut t);
         let before: Vec<f64> = [0, 1].map(|s| t.iter().filter(|t| t.surface == s).map(|t| area(&p, t)).sum()).to_vec();
-        let (out, stats) = conform(&mut p, &t, 2.0, usize::MAX).expect("within the limit");
+        let (out, stats, _) = conform(&mut p, &t, 2.0, usize::MAX, &[], &|_| false).expect("within the limit");
         assert_eq!(stats.cut, 4, "{stats:?}");
         for s in [0, 1] {
             let after: f64 = out.iter().filter(|t| t.surface == s).map(|t| area(&p, t)).sum();
@@ -823,7 +847,7 @@ mod tests {
         let d = |x: f64, y: f64, z: f64| DVec3::new(x, y, z);
         quad(&mut p, [d(0.45, -0.3, 0.05), d(0.45, -0.3, 0.35), d(0.45, 0.1, 0.35), d(0.45, 0.1, 0.05)], 2, &mut t);
         let before: f64 = t.iter().filter(|t| t.surface == 0).map(|t| area(&p, t)).sum();
-        let (out, stats) = conform(&mut p, &t, 2.0, usize::MAX).expect("within the limit");
+        let (out, stats, _) = conform(&mut p, &t, 2.0, usize::MAX, &[], &|_| false).expect("within the limit");
         assert!(stats.cut >= 4, "{stats:?}");
         let after: f64 = out.iter().filter(|t| t.surface == 0).map(|t| area(&p, t)).sum();
         assert!((after - before).abs() < 1e-12);
@@ -844,7 +868,7 @@ mod tests {
             t.push(tri([q[0], q[1], q[2]], 0, &p));
             t.push(tri([q[0], q[2], q[3]], 0, &p));
         }
-        let (out, stats) = conform(&mut p, &t, 2.0, usize::MAX).expect("within the limit");
+        let (out, stats, _) = conform(&mut p, &t, 2.0, usize::MAX, &[], &|_| false).expect("within the limit");
         assert_eq!(stats, ContactStats::default());
         assert_eq!(out.len(), t.len());
         assert_eq!(p.len(), 8);
@@ -853,6 +877,6 @@ mod tests {
     #[test]
     fn the_limit_is_honoured() {
         let (mut p, t) = floor_and_box([0.3, 0.2], [0.6, 0.7], 0.4);
-        assert!(conform(&mut p, &t, 2.0, t.len()).is_none());
+        assert!(conform(&mut p, &t, 2.0, t.len(), &[], &|_| false).is_none());
     }
 }

@@ -14,6 +14,7 @@
 
 pub mod contact;
 pub mod refine;
+pub mod shadow;
 
 use crate::cancel::{Interrupt, Interrupted};
 use crate::color::{Radiosity, Rgb};
@@ -21,6 +22,7 @@ use crate::scene::texture::Texture;
 use crate::scene::{Material, Scene, SurfaceSource, MAX_COORDINATE};
 use glam::{DVec3, Vec3};
 use refine::{RefineStats, Tri};
+use shadow::{Caster, Discontinuity};
 use std::collections::HashMap;
 
 /// Element corners are averaged into one display vertex only if their faces meet at less than this
@@ -170,6 +172,9 @@ pub struct Mesh {
     pub extent: f64,
     pub stats: MeshStats,
     pub warnings: Vec<String>,
+    /// The hard shadow lines the input was cut along, kept so that further refinement smooths
+    /// within their sides too.
+    discontinuities: Vec<Discontinuity>,
     /// The refinement triangles behind `faces` (same order), kept for further refinement.
     tris: Vec<Tri>,
     /// The scene's textures, for element reflectance and emission (shared, not copied).
@@ -188,6 +193,9 @@ pub struct MeshSettings {
     /// a contact line and light does not crawl under the blocks of the Cornell box (the README's
     /// benchmark gives the error with and without).
     pub contacts: bool,
+    /// Cut the input along the hard shadows of suns and point lights too, and smooth the display
+    /// only within each side of them ([`shadow`]). Needs `contacts`.
+    pub shadows: bool,
 }
 
 /// A group of elements that would shoot more than this fraction of the scene's emitted power
@@ -207,7 +215,7 @@ pub const DEFAULT_ELEMENTS_PER_PATCH: usize = 16;
 
 impl MeshSettings {
     pub fn new(max_elements: usize) -> Self {
-        MeshSettings { max_elements, elements_per_patch: DEFAULT_ELEMENTS_PER_PATCH, contacts: true }
+        MeshSettings { max_elements, elements_per_patch: DEFAULT_ELEMENTS_PER_PATCH, contacts: true, shadows: true }
     }
 }
 
@@ -267,6 +275,7 @@ impl Mesh {
         let side_count = |t: &Tri| sides[surfaces[t.surface as usize].material] as usize;
         let base: usize = tris.iter().map(side_count).sum();
 
+        let mut lines = Vec::new();
         let (positions, tris, h, refine_stats) = if base >= settings.max_elements {
             if base > settings.max_elements {
                 warnings.push(format!(
@@ -281,23 +290,34 @@ impl Mesh {
             if interrupted() {
                 return Err(Interrupted);
             }
-            // Element edges on every contact line first, unless that alone would fill the budget.
-            let mut cut_positions = positions.clone();
-            // The triangulation crate asserts its own invariants; should one fail on some
-            // degenerate input, that input is meshed uncut rather than failing.
-            let cut = settings.contacts.then(|| {
-                std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-                    contact::conform(&mut cut_positions, &tris, extent, settings.max_elements)
+            // Element edges on every contact line and hard shadow line first, unless that alone
+            // would fill the budget; then contact lines only.
+            let casters = if settings.shadows { casters(scene) } else { Vec::new() };
+            let attempts: Vec<&[Caster]> = if casters.is_empty() { vec![&[]] } else { vec![&casters, &[]] };
+            let mut cut = None;
+            for casters in attempts.into_iter().filter(|_| settings.contacts) {
+                let mut p = positions.clone();
+                // The triangulation crate asserts its own invariants; should one fail on some
+                // degenerate input, that input is meshed uncut rather than failing.
+                let done = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+                    contact::conform(&mut p, &tris, extent, settings.max_elements, casters, &|t| side_count(t) == 2)
                 }))
                 .ok()
-                .flatten()
-            });
-            let (positions, tris) = match cut.flatten() {
-                Some((cut, c)) if cut.iter().map(side_count).sum::<usize>() < settings.max_elements => {
-                    stats.contact = c;
-                    (cut_positions, cut)
+                .flatten();
+                if let Some((t, c, l)) = done {
+                    if t.iter().map(side_count).sum::<usize>() < settings.max_elements {
+                        cut = Some((p, t, c, l));
+                        break;
+                    }
                 }
-                _ => (positions, tris),
+            }
+            let (positions, tris) = match cut {
+                Some((p, t, c, l)) => {
+                    stats.contact = c;
+                    lines = l;
+                    (p, t)
+                }
+                None => (positions, tris),
             };
             // Each bisection halves an area: k elements per patch means patch edges √k times longer.
             let scale = (settings.elements_per_patch.max(1) as f64).sqrt();
@@ -309,7 +329,7 @@ impl Mesh {
         stats.target_edge = h;
         stats.refine = refine_stats;
         let textures = std::sync::Arc::new(scene.textures.clone());
-        Ok(assemble(&scene.materials, textures, positions, tris, surfaces, stats, extent, warnings))
+        Ok(assemble(&scene.materials, textures, positions, tris, surfaces, lines, stats, extent, warnings))
     }
 
     /// A copy with every face that holds a marked element (one flag per element) bisected once,
@@ -336,10 +356,16 @@ impl Mesh {
             positions,
             tris,
             self.surfaces.clone(),
+            self.discontinuities.clone(),
             stats,
             self.extent,
             self.warnings.clone(),
         )
+    }
+
+    /// The hard shadow lines the input was cut along ([`shadow`]).
+    pub fn discontinuities(&self) -> &[Discontinuity] {
+        &self.discontinuities
     }
 
     /// The scene's textures, which [`Material::textures`] index.
@@ -435,6 +461,7 @@ fn assemble(
     positions: Vec<DVec3>,
     tris: Vec<Tri>,
     surfaces: Vec<SurfaceInfo>,
+    discontinuities: Vec<Discontinuity>,
     stats: MeshStats,
     extent: f64,
     warnings: Vec<String>,
@@ -481,7 +508,8 @@ fn assemble(
         let back = if material.double_sided { make(Side::Back, -normal) } else { NO_ELEMENT };
         faces.push(Face { v: t.v, front, back, surface: t.surface, normal, offset: normal.dot(p[0]) });
     }
-    let (corner_group, group_count) = smoothing_groups(&positions, &faces, &elements, &tris);
+    let lines = shadow::LineIndex::new(&discontinuities, extent);
+    let (corner_group, group_count) = smoothing_groups(&positions, &faces, &elements, &tris, &lines);
     let (patches, patch_elements) = make_patches(&mut elements, &tris);
     Mesh {
         positions,
@@ -496,9 +524,23 @@ fn assemble(
         extent,
         stats,
         warnings,
+        discontinuities,
         tris,
         textures,
     }
+}
+
+/// The scene's sources of hard shadows: its suns and point lights (spot lights as points: their
+/// cones' edges are soft).
+fn casters(scene: &Scene) -> Vec<Caster> {
+    let suns = scene.lights.suns.iter().map(|s| Caster::Direction(s.direction));
+    let points = scene.lights.points.iter().map(|p| Caster::Point(p.position.as_dvec3()));
+    suns.chain(points)
+        .filter(|c| match c {
+            Caster::Direction(d) => d.is_normalized(),
+            Caster::Point(p) => p.is_finite(),
+        })
+        .collect()
 }
 
 /// Shooting patches for a mesh that is not refined (more input triangles than the budget): nearby
@@ -584,7 +626,13 @@ fn make_patches(elements: &mut [Element], tris: &[Tri]) -> (Vec<Patch>, Vec<u32>
 
 /// Assigns each element corner a smoothing group (see the module docs). Greedy clustering against
 /// group leaders keeps it linear in the vertex valence.
-fn smoothing_groups(positions: &[DVec3], faces: &[Face], elements: &[Element], tris: &[Tri]) -> (Vec<u32>, usize) {
+fn smoothing_groups(
+    positions: &[DVec3],
+    faces: &[Face],
+    elements: &[Element],
+    tris: &[Tri],
+    lines: &shadow::LineIndex<'_>,
+) -> (Vec<u32>, usize) {
     let cos_crease = CREASE_ANGLE_DEG.to_radians().cos();
     let cos_authored = AUTHORED_NORMAL_ANGLE_DEG.to_radians().cos() as f32;
     // Corners incident to each vertex (CSR).
@@ -607,8 +655,8 @@ fn smoothing_groups(positions: &[DVec3], faces: &[Face], elements: &[Element], t
     }
     let mut group = vec![u32::MAX; 3 * elements.len()];
     let mut count = 0u32;
-    // (surface, side, leader normal, leader authored normal, group)
-    let mut leaders: Vec<(u32, Side, DVec3, Vec3, u32)> = Vec::new();
+    // (surface, side, leader normal, leader authored normal, side of the shadow lines, group)
+    let mut leaders: Vec<(u32, Side, DVec3, Vec3, u32, u32)> = Vec::new();
     for v in 0..positions.len() {
         leaders.clear();
         for &(fi, k) in &incident[start[v] as usize..start[v + 1] as usize] {
@@ -620,16 +668,18 @@ fn smoothing_groups(positions: &[DVec3], faces: &[Face], elements: &[Element], t
                 }
                 let el = &elements[e as usize];
                 let authored = authored * sign as f32;
-                let found = leaders.iter().find(|(s, side, n, a, _)| {
+                let mask = lines.side_mask(positions[v], el.centroid, el.normal);
+                let found = leaders.iter().find(|(s, side, n, a, m, _)| {
                     *s == el.surface
                         && *side == el.side
+                        && *m == mask
                         && n.dot(el.normal) >= cos_crease
                         && (a.dot(authored) >= cos_authored || (*a == Vec3::ZERO && authored == Vec3::ZERO))
                 });
                 let g = match found {
-                    Some(l) => l.4,
+                    Some(l) => l.5,
                     None => {
-                        leaders.push((el.surface, el.side, el.normal, authored, count));
+                        leaders.push((el.surface, el.side, el.normal, authored, mask, count));
                         count += 1;
                         count - 1
                     }

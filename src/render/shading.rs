@@ -32,7 +32,8 @@ impl Shading {
     /// groups (about a dozen), each weighted by 1/|c_n − c_e|²; the corner estimate
     /// `B_e + ∇B_e·(v − c_e)` is limited to the range of the values it was fitted to (Barth &
     /// Jespersen 1989: no new extremes, so a shadow edge does not ring) except on the surface's
-    /// boundary, where extrapolating past every centroid is the point; a vertex takes the
+    /// boundary, where extrapolating past every centroid is the point (there by at most the range's
+    /// width beyond either end); a vertex takes the
     /// inverse-distance weighted mean of its elements' estimates, clamped at zero.
     ///
     /// Radiosity linear over a surface comes out exact at every vertex — on its boundary too, and
@@ -90,7 +91,12 @@ impl Shading {
                 [0, 1, 2].map(|k| {
                     let d = corners[k] - el.centroid;
                     let mut est = values[e].0 + g1 * d.dot(t1) + g2 * d.dot(t2);
-                    if !nb.boundary[mesh.corner_group[3 * e + k] as usize] {
+                    if nb.boundary[mesh.corner_group[3 * e + k] as usize] {
+                        // Past the last centroid by at most the fitted values' spread: a sliver's
+                        // gradient (a cut a hair's breadth from an edge) cannot blow the corner up.
+                        let span = hi - lo;
+                        est = est.zip(lo - span, f64::max).zip(hi + span, f64::min);
+                    } else {
                         est = est.zip(lo, f64::max).zip(hi, f64::min);
                     }
                     (est, 1.0 / d.length().max(1e-300))

@@ -259,3 +259,62 @@ fn a_ground_under_an_object_catches_its_shadow() {
     let min_open = open.iter().cloned().fold(f64::MAX, f64::min);
     assert!(max_under < 0.1 * min_open, "under the box {max_under}, in the open {min_open}");
 }
+
+/// A 1 m plate 1 m above a 4 m ground, under a sun from (0.3, −1, 0.2): its shadow on the ground
+/// is the plate moved by `h · d_xz / |d_y|`, a parallelogram; `inside` says where a ground point is.
+fn plate_over_ground(meshed: MeshSettings) -> (Model, Vec<Radiosity>, impl Fn(DVec3) -> f64) {
+    let mut s = Scene::new();
+    let m = s.add_material(material(0.5, 0.0));
+    add_quad(&mut s, "ground", m, DVec3::new(-2.0, 0.0, 2.0), DVec3::X * 4.0, DVec3::Z * -4.0);
+    add_quad(&mut s, "plate", m, DVec3::new(-0.5, 1.0, 0.5), DVec3::X, DVec3::NEG_Z);
+    let d = DVec3::new(0.3, -1.0, 0.2).normalize();
+    s.lights.suns.push(sun(d, 1.0));
+    let mut model = Model::of(&s, &meshed);
+    model.lights.sky = None;
+    let mut solver = Solver::new(&model, SolverSettings { threshold: 1e-6, ..SolverSettings::default() });
+    solver.run(&CancelToken::new(), &mut Quiet);
+    let b = solver.radiosity().to_vec();
+    drop(solver);
+    let shift = DVec3::new(d.x, 0.0, d.z) / -d.y;
+    // Signed distance inside the shadow square (positive inside), metres.
+    let inside = move |x: DVec3| {
+        let q = x - shift;
+        (0.5 - q.x.abs()).min(0.5 - q.z.abs())
+    };
+    (model, b, inside)
+}
+
+#[test]
+fn a_sun_shadow_edge_is_an_element_edge_and_stays_sharp_on_screen() {
+    let (model, b, inside) = plate_over_ground(MeshSettings::new(3000));
+    let mesh = &model.mesh;
+    let corners = model.corner_values(&b);
+    let lit = 0.5 / PI * DVec3::new(0.3, -1.0, 0.2).normalize().y.abs() * PI; // ρ E cos θ
+    let (mut straddling, mut checked) = (0, 0);
+    for (e, el) in mesh.elements.iter().enumerate() {
+        if el.surface != 0 {
+            continue;
+        }
+        let face = &mesh.faces[el.face as usize];
+        let s = face.v.map(|v| inside(mesh.positions[v as usize]));
+        let tol = 1e-6;
+        if s.iter().any(|&x| x > tol) && s.iter().any(|&x| x < -tol) {
+            straddling += 1;
+            continue;
+        }
+        checked += 1;
+        let shadowed = s.iter().any(|&x| x > tol);
+        let want = if shadowed { 0.0 } else { lit };
+        assert!((b[e].r - want).abs() <= 0.02 * lit, "element {e}: B {} for {want}", b[e].r);
+        for k in 0..3 {
+            let v = corners[mesh.corner_group[3 * e + k] as usize].r;
+            assert!(
+                (v - want).abs() <= 0.02 * lit,
+                "element {e} corner {k}: {v} for {want} (shadow {shadowed}) s {s:?} at {:?} stats {:?}",
+                mesh.positions[face.v[k] as usize],
+                mesh.stats.contact
+            );
+        }
+    }
+    assert_eq!(straddling, 0, "{straddling} ground elements straddle the shadow's edge ({checked} do not)");
+}

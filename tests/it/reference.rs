@@ -104,6 +104,37 @@ fn default_settings_are_close_to_the_path_tracer() {
     assert!(off_light < 0.014, "pixels not seeing the light: {off_light}");
 }
 
+/// Relative L2 error over all pixels of `scenes/outdoor.gltf` (three blocks on a ground under a sun)
+/// at 256² with `settings`, against the path-traced `reference` of the same lighting.
+fn outdoor_error(settings: Settings, reference: &str) -> f64 {
+    let file = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("scenes/outdoor.gltf");
+    let scene =
+        load_slice(&std::fs::read(file).unwrap(), &NoExternal, "outdoor.gltf", &ImportLimits::default()).unwrap();
+    let settings = Settings { width: Some(256), height: Some(256), ..settings };
+    let prepared = pipeline::prepare(scene, &settings, &Caps::default(), 0.0, &CancelToken::new()).unwrap();
+    let solved = pipeline::solve(&prepared, &CancelToken::new(), &mut Quiet);
+    let image = prepared.render(&solved.model, &solved.display, None);
+    let all = relative_l2(&image, &read(reference), None).unwrap();
+    println!(
+        "outdoor 256², {} elements: relative L2 {:.2} % over all pixels",
+        solved.model.mesh.elements.len(),
+        100.0 * all
+    );
+    all
+}
+
+/// The sun's hard shadows are meshed to (`hemirad::mesh::shadow`): at the defaults the outdoor
+/// scene lands within the 2 % of the path tracer, under the sun alone and with a sky.
+#[test]
+fn sun_and_sky_at_the_defaults_are_close_to_the_path_tracer() {
+    // Measured (README, "Sun and sky"): 1.09 % and 1.53 %; without the shadow lines 3.88 and
+    // 2.81 %. The sky's reference carries 1.37 % of noise of its own.
+    let sun = outdoor_error(Settings::default(), "outdoor_256.exr");
+    assert!(sun < 0.013, "sun: {sun}");
+    let sky = outdoor_error(Settings { sky: "0.3".parse().unwrap(), ..Settings::default() }, "outdoor_sky_256.exr");
+    assert!(sky < 0.018, "sun and sky: {sky}");
+}
+
 /// Adaptive meshing reaches the uniform default mesh's error off the light with at least three
 /// times fewer elements (`hemirad render --adaptive --elements 5000`, which takes R = 256).
 #[test]
