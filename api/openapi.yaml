@@ -56,6 +56,7 @@ paths:
         - {name: strong_shot, in: query, schema: {$ref: '#/components/schemas/SettingsInput/properties/strong_shot'}}
         - {name: sky, in: query, schema: {$ref: '#/components/schemas/SettingsInput/properties/sky'}}
         - {name: ground, in: query, schema: {$ref: '#/components/schemas/SettingsInput/properties/ground'}}
+        - {name: meshing, in: query, schema: {$ref: '#/components/schemas/SettingsInput/properties/meshing'}}
         - name: dry_run
           in: query
           description: Validate and mesh the scene and return its statistics without queueing.
@@ -746,11 +747,16 @@ components:
           minimum: 0
           maximum: 0.999
           description: 'Add a diffuse ground of this reflectance under the scene''s bounding box, reaching far enough to catch its shadows (the CLI''s `--ground` alone: 0.5); absent: no ground.'
+        meshing:
+          type: integer
+          minimum: 1
+          maximum: 2
+          description: 'Meshing rules, by version: 1 cuts the input where surfaces meet; 2 also along the hard shadows of suns and point lights; default: the latest, 2. The settings in force name the version, so a kept job is rebuilt to the mesh it was solved on.'
       additionalProperties: false
     Settings:
       type: object
       description: The settings in force, defaults and server limits applied (`null` where a setting follows from others).
-      required: [width, height, elements, patch_elements, hemicube, threshold, max_shots, time_limit, camera, supersample, exposure, tonemap, bake, seed, fixed_hemicube, overshoot, adaptive, form_factors, weak_shot, strong_shot, sky, ground]
+      required: [width, height, elements, patch_elements, hemicube, threshold, max_shots, time_limit, camera, supersample, exposure, tonemap, bake, seed, fixed_hemicube, overshoot, adaptive, form_factors, weak_shot, strong_shot, sky, ground, meshing]
       properties:
         width:
           type: [integer, 'null']
@@ -868,6 +874,11 @@ components:
           minimum: 0
           maximum: 0.999
           description: 'Add a diffuse ground of this reflectance under the scene''s bounding box, reaching far enough to catch its shadows (the CLI''s `--ground` alone: 0.5); absent: no ground.'
+        meshing:
+          type: [integer, 'null']
+          minimum: 1
+          maximum: 2
+          description: 'Meshing rules, by version: 1 cuts the input where surfaces meet; 2 also along the hard shadows of suns and point lights. The settings in force name the version, so a kept job is rebuilt to the mesh it was solved on.'
       additionalProperties: false
     SettingsSchema:
       type: object

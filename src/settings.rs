@@ -107,7 +107,19 @@ pub struct Settings {
     /// Add a diffuse ground of this reflectance under the scene (`--ground` alone: 0.5).
     #[arg(long, num_args = 0..=1, default_missing_value = "0.5")]
     pub ground: Option<f64>,
+    /// Meshing rules, by version: 1 cuts the input where surfaces meet; 2 also along the hard
+    /// shadows of suns and point lights [default: the latest, 2]. The settings in force name the
+    /// version, so a kept job is rebuilt to the mesh it was solved on by any later server.
+    #[arg(long)]
+    pub meshing: Option<u32>,
 }
+
+/// The latest meshing rules ([`Settings::meshing`]).
+pub const MESHING: u32 = 2;
+
+/// The meshing rules of a kept job whose settings name none: it was meshed before versions were
+/// recorded, by version 1.
+pub const UNRECORDED_MESHING: u32 = 1;
 
 /// Which sky lights a job (the `sky` setting), written `auto`, `none` or as a [`Sky`].
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
@@ -255,11 +267,12 @@ impl Settings {
             b("weak_shot", 0.0, 1.0),
             b("strong_shot", 0.0, 1.0),
             b("ground", 0.0, crate::scene::MAX_REFLECTANCE),
+            b("meshing", 1.0, MESHING as f64),
         ]
     }
 
     /// The numeric settings' values by name (`None` for an unset optional one).
-    fn numbers(&self) -> [(&'static str, Option<f64>); 15] {
+    fn numbers(&self) -> [(&'static str, Option<f64>); 16] {
         [
             ("width", self.width.map(|v| v as f64)),
             ("height", self.height.map(|v| v as f64)),
@@ -276,6 +289,7 @@ impl Settings {
             ("weak_shot", Some(self.weak_shot)),
             ("strong_shot", Some(self.strong_shot)),
             ("ground", self.ground),
+            ("meshing", self.meshing.map(f64::from)),
         ]
     }
 
@@ -317,6 +331,7 @@ impl Settings {
     pub fn uniform_mesh(&self) -> crate::mesh::MeshSettings {
         crate::mesh::MeshSettings {
             elements_per_patch: self.patch_elements,
+            shadows: self.meshing.unwrap_or(MESHING) >= 2,
             ..crate::mesh::MeshSettings::new(self.element_budget())
         }
     }
@@ -531,6 +546,7 @@ mod tests {
             strong_shot: 0.01,
             sky: SkyChoice::Given(Sky::Overcast(crate::color::Radiance(crate::color::Rgb::new(0.5, 1.0, 2.0)))),
             ground: Some(0.3),
+            meshing: Some(1),
         };
         let json = serde_json::to_value(&s).unwrap();
         assert_eq!(json["form_factors"], "raycast");

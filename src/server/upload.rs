@@ -333,6 +333,8 @@ pub async fn rebuild(
     metrics: &Metrics,
 ) -> Result<Prepared, String> {
     let source = store.submission(id).await.map_err(|e| e.to_string())?.ok_or("the job's submission was not kept")?;
+    // Settings kept before meshing versions were recorded name none: they were meshed by version 1.
+    let settings = Settings { meshing: settings.meshing.or(Some(crate::settings::UNRECORDED_MESHING)), ..settings };
     let permit = imports.clone().acquire_owned().await.map_err(|_| "import permits closed".to_string())?;
     if config.faults.stall_next_rebuild.swap(false, Ordering::SeqCst) {
         config.faults.release_rebuild.notified().await;

@@ -289,7 +289,7 @@ fn a_sun_shadow_edge_is_an_element_edge_and_stays_sharp_on_screen() {
     let (model, b, inside) = plate_over_ground(MeshSettings::new(3000));
     let mesh = &model.mesh;
     let corners = model.corner_values(&b);
-    let lit = 0.5 / PI * DVec3::new(0.3, -1.0, 0.2).normalize().y.abs() * PI; // ρ E cos θ
+    let lit = 0.5 * DVec3::new(0.3, -1.0, 0.2).normalize().y.abs(); // ρ E cos θ
     let (mut straddling, mut checked) = (0, 0);
     for (e, el) in mesh.elements.iter().enumerate() {
         if el.surface != 0 {
@@ -317,4 +317,18 @@ fn a_sun_shadow_edge_is_an_element_edge_and_stays_sharp_on_screen() {
         }
     }
     assert_eq!(straddling, 0, "{straddling} ground elements straddle the shadow's edge ({checked} do not)");
+
+    // Meshing version 1 (no shadow lines) leaves the edge inside elements.
+    let (model, _, inside) = plate_over_ground(MeshSettings { shadows: false, ..MeshSettings::new(3000) });
+    let mesh = &model.mesh;
+    let straddling = mesh
+        .elements
+        .iter()
+        .filter(|el| el.surface == 0)
+        .filter(|el| {
+            let s = mesh.faces[el.face as usize].v.map(|v| inside(mesh.positions[v as usize]));
+            s.iter().any(|&x| x > 1e-6) && s.iter().any(|&x| x < -1e-6)
+        })
+        .count();
+    assert!(straddling > 0, "without shadow lines the edge runs through elements");
 }

@@ -376,7 +376,7 @@ fn job_validators_and_event_ids_never_repeat_across_a_crash() {
 /// A value other than its default for every job setting, as `name=value` (a flag without a
 /// value for the CLI's booleans). The test below refuses a setting missing from this list, so a
 /// new one is covered as soon as it is declared.
-const EVERY_SETTING: [(&str, &str); 22] = [
+const EVERY_SETTING: [(&str, &str); 23] = [
     ("width", "40"),
     ("height", "30"),
     ("elements", "3000"),
@@ -399,7 +399,35 @@ const EVERY_SETTING: [(&str, &str); 22] = [
     ("strong_shot", "0.02"),
     ("sky", "overcast:0.5"),
     ("ground", "0.3"),
+    ("meshing", "1"),
 ];
+
+/// A job kept by a server from before meshing versions were recorded names none in its settings;
+/// it was meshed by version 1 (no shadow lines), and a later server rebuilds that mesh to render a
+/// new view of it. Simulated: a sun-lit job meshed by version 1, its record then stripped of the
+/// version, as an older server wrote it.
+#[test]
+fn a_kept_job_that_names_no_meshing_version_is_rebuilt_to_version_1() {
+    let scene = std::fs::read(std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("scenes/outdoor.gltf")).unwrap();
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path();
+    let mut s = start(dir);
+    let id = submit(&s, "elements=1500&hemicube=32&width=16&height=16&meshing=1", "model/gltf+json", &scene)["id"]
+        .as_str()
+        .unwrap()
+        .to_owned();
+    let j = wait_state(&s, &id, "converged");
+    assert_eq!(j["settings"]["meshing"], 1);
+    s.kill();
+    let record = dir.join("jobs").join(&id).join("job.json");
+    let mut kept: Value = serde_json::from_slice(&std::fs::read(&record).unwrap()).unwrap();
+    assert!(kept["settings"].as_object_mut().unwrap().remove("meshing").is_some(), "the record names the version");
+    std::fs::write(&record, serde_json::to_vec(&kept).unwrap()).unwrap();
+    let s = start(dir);
+    assert_eq!(job(&s, &id)["settings"]["meshing"], Value::Null);
+    let view = get(&s.url(&format!("/v1/jobs/{id}/image.png?width=8")));
+    assert_eq!(view.status, 200, "{}", String::from_utf8_lossy(&view.body));
+}
 
 #[test]
 fn every_setting_survives_a_kill_and_gives_the_cli_s_bytes() {
