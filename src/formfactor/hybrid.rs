@@ -25,6 +25,15 @@ use rayon::prelude::*;
 /// A patch usually shoots several times, and its factors depend on geometry only.
 pub const NEAR_CACHE_ENTRIES: usize = 8 << 20;
 
+/// A patch of more elements than this shoots by the hemicube alone. Its near field costs members ×
+/// near receivers exact factors, which grows as the square of its element count: such patches are
+/// the clusters of input triangles that shoot for a scene of more triangles than the element
+/// budget ([`crate::mesh`]), where the elements are the input's own and too many to refine anyway.
+/// A refined mesh's patches hold about the `patch_elements` setting, at most
+/// [`crate::settings::MAX_PATCH_ELEMENTS`] (a few more where conformity splits further): the cap
+/// leaves them twice that.
+pub const NEAR_FIELD_MEMBERS: usize = 2 * crate::settings::MAX_PATCH_ELEMENTS;
+
 /// The near field of one patch: its near receivers `(j, at)` in grid order, and for each receiver
 /// with any light (`at != u32::MAX`) the factors `F_je` to the patch's elements at
 /// `factors[at..at + members]`.
@@ -155,6 +164,9 @@ impl RowSource<PatchShot<'_>> for HybridRows {
         }
         let mesh = &model.mesh;
         let p = shot.patch.index();
+        if mesh.patches[p].count as usize > NEAR_FIELD_MEMBERS {
+            return Ok(cov);
+        }
         // F_Pj = A_j Σ_e (B_e / Σ B A) F_je.
         let rows = match self.cache[p].take() {
             Some(rows) => rows,

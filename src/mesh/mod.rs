@@ -284,7 +284,16 @@ impl Mesh {
                 ));
             }
             let mut tris = tris;
-            cluster_tags(&mut tris, &positions, settings.elements_per_patch);
+            // Every input triangle stays a receiver, but the scene shoots from about as many
+            // patches as the budget makes (budget / patch_elements): each shot draws every element,
+            // so shots must follow the budget, not the input.
+            let per_patch = if settings.elements_per_patch <= 1 {
+                1
+            } else {
+                let patches = (settings.max_elements / settings.elements_per_patch).max(1);
+                base.div_ceil(patches).max(settings.elements_per_patch)
+            };
+            cluster_tags(&mut tris, &positions, per_patch);
             (positions, tris, f64::INFINITY, RefineStats::default())
         } else {
             if interrupted() {
@@ -546,7 +555,10 @@ fn casters(scene: &Scene) -> Vec<Caster> {
 /// Shooting patches for a mesh that is not refined (more input triangles than the budget): nearby
 /// triangles of one surface that face the same principal direction, grouped in a grid whose cells
 /// hold about `per_patch` of them, so shots scale with the patch count even for million-triangle
-/// inputs.
+/// inputs. Such patches are curved where the input is (a sphere's sixth): a shot looks from one of
+/// its elements (the solver's eye), which is the point-source approximation substructuring makes
+/// anyway, and the hybrid rows leave their near field to the hemicube
+/// ([`crate::formfactor::hybrid::NEAR_FIELD_MEMBERS`]).
 fn cluster_tags(tris: &mut [Tri], positions: &[DVec3], per_patch: usize) {
     if per_patch <= 1 || tris.is_empty() {
         for (i, t) in tris.iter_mut().enumerate() {
@@ -714,6 +726,44 @@ pub(crate) mod tests {
         ];
         s.add_surface("quad", m, p, vec![[0, 1, 2], [0, 2, 3]]).unwrap();
         s
+    }
+
+    /// A scene of more triangles than the budget keeps every one as an element but shoots from
+    /// about as many patches as the budget would make (budget / patch_elements), each of one side
+    /// and facing one way.
+    #[test]
+    fn an_input_over_the_budget_shoots_from_the_budget_s_patch_count() {
+        let mut s = Scene::new();
+        let m = s.add_material(Material {
+            source: None,
+            reflectance: Rgb::splat(0.5),
+            emission: Radiance::default(),
+            double_sided: false,
+            textures: Default::default(),
+        });
+        let n = 100;
+        let p: Vec<Vec3> = (0..=n)
+            .flat_map(|i| (0..=n).map(move |j| Vec3::new(i as f32 / n as f32, 0.0, j as f32 / n as f32)))
+            .collect();
+        let at = |i: u32, j: u32| i * (n + 1) + j;
+        let t: Vec<[u32; 3]> = (0..n)
+            .flat_map(|i| {
+                (0..n).flat_map(move |j| {
+                    [[at(i, j), at(i, j + 1), at(i + 1, j)], [at(i + 1, j), at(i, j + 1), at(i + 1, j + 1)]]
+                })
+            })
+            .collect();
+        s.add_surface("grid", m, p, t).unwrap();
+        let mesh = Mesh::build(&s, &MeshSettings::new(2000));
+        assert_eq!(mesh.elements.len(), 2 * (n * n) as usize, "every input triangle is an element");
+        let want = 2000 / DEFAULT_ELEMENTS_PER_PATCH;
+        assert!(
+            (want / 2..=want * 2).contains(&mesh.patches.len()),
+            "{} patches for a budget of {want}",
+            mesh.patches.len()
+        );
+        let members: usize = mesh.patches.iter().map(|p| p.count as usize).sum();
+        assert_eq!(members, mesh.elements.len());
     }
 
     #[test]
