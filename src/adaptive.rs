@@ -60,6 +60,7 @@ impl AdaptiveSettings {
             elements_per_patch: ((uniform.elements_per_patch as f64 * self.initial_fraction).round() as usize).max(1),
             contacts: uniform.contacts,
             shadows: uniform.shadows,
+            covers: uniform.covers,
         }
     }
 }

@@ -108,14 +108,15 @@ pub struct Settings {
     #[arg(long, num_args = 0..=1, default_missing_value = "0.5")]
     pub ground: Option<f64>,
     /// Meshing rules, by version: 1 cuts the input where surfaces meet; 2 also along the hard
-    /// shadows of suns and point lights [default: the latest, 2]. The settings in force name the
+    /// shadows of suns and point lights; 3 also along the outlines of covers (a light panel just
+    /// below the ceiling) [default: the latest, 3]. The settings in force name the
     /// version, so a kept job is rebuilt to the mesh it was solved on by any later server.
     #[arg(long)]
     pub meshing: Option<u32>,
 }
 
 /// The latest meshing rules ([`Settings::meshing`]).
-pub const MESHING: u32 = 2;
+pub const MESHING: u32 = 3;
 
 /// The meshing rules of a kept job whose settings name none: it was meshed before versions were
 /// recorded, by version 1.
@@ -332,6 +333,7 @@ impl Settings {
         crate::mesh::MeshSettings {
             elements_per_patch: self.patch_elements,
             shadows: self.meshing.unwrap_or(MESHING) >= 2,
+            covers: self.meshing.unwrap_or(MESHING) >= 3,
             ..crate::mesh::MeshSettings::new(self.element_budget())
         }
     }

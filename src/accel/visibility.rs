@@ -152,7 +152,9 @@ pub(crate) fn hemisphere_directions(n: usize) -> Vec<DVec3> {
 const BURIAL_RAYS: usize = 16;
 
 /// Elements that lie inside a solid or under a cover: at least 15 of 16 cosine-distributed rays
-/// from the centroid hit the non-radiating back of a single-sided face. They receive nothing and
+/// from the centroid hit the non-radiating back of a single-sided face, or (if the mesh was cut
+/// along its covers' outlines, [`crate::mesh::cover`]) the ray along the normal meets the back of a
+/// parallel one within [`Mesh::cover_gap`]. They receive nothing and
 /// cannot be seen, so display smoothing must not average them into their visible neighbours (the
 /// floor under a block, the ceiling behind a light mounted just below it). `None` if `interrupted`
 /// said so (polled every few thousand elements).
@@ -170,6 +172,17 @@ pub fn buried_elements(mesh: &Mesh, vis: &Visibility, interrupted: &(dyn Fn() ->
             }
             if stop.load(std::sync::atomic::Ordering::Relaxed) {
                 return false;
+            }
+            // Under a cover the input was cut along: the ray along the normal meets the back of a
+            // parallel one-sided face within the gap.
+            if let Some(gap) = mesh.cover_gap() {
+                let covered = vis.first_hit(e.centroid, e.normal, e.normal).is_some_and(|(f, t)| {
+                    let face = &mesh.faces[f];
+                    face.back == crate::mesh::NO_ELEMENT && face.normal.dot(e.normal) > 1.0 - 1e-9 && t <= gap
+                });
+                if covered {
+                    return true;
+                }
             }
             let (tx, ty) = e.normal.any_orthonormal_pair();
             // Buried means at most one ray escapes or sees a front: stop at the second (most

@@ -24,8 +24,9 @@
 //! sliver's elements, thin and short of hemicube pixels, come out noisy and pull the smoothed
 //! vertex values along them off.
 
+use super::cover::cover_cuts;
 use super::refine::Tri;
-use super::shadow::{shadow_cuts, Caster, Discontinuity};
+use super::shadow::{shadow_cuts, Caster, Discontinuity, ShadowCuts};
 use glam::DVec3;
 use spade::handles::FixedVertexHandle;
 use spade::{ConstrainedDelaunayTriangulation, HasPosition, Point2, Triangulation};
@@ -66,6 +67,10 @@ pub struct ContactStats {
     pub shadow_lines: usize,
     /// Lights whose shadows were too costly to find (see [`super::shadow::MAX_TESTS`]).
     pub shadows_skipped: usize,
+    /// Cover outlines cut along ([`super::cover`]).
+    pub cover_lines: usize,
+    /// Whether covers were too costly to find (parallel surfaces of too many triangles).
+    pub covers_skipped: bool,
 }
 
 /// A triangle's plane: `n · x = d`, `n` unit.
@@ -137,8 +142,9 @@ impl HasPosition for Site {
     }
 }
 
-/// Cuts `tris` along their mutual intersections (see the module docs) and along the hard shadows
-/// of `casters` ([`super::shadow`]; `two_sided` says which triangles radiate from both sides). New vertices are appended
+/// Cuts `tris` along their mutual intersections (see the module docs), along the hard shadows
+/// of `casters` ([`super::shadow`]) and, if `covers`, along the outlines of covers
+/// ([`super::cover`]); `two_sided` says which triangles radiate from both sides. New vertices are appended
 /// to `positions`. Gives up (`None`; `positions` may have grown) if more than `limit` triangles
 /// would come out or a triangulation fails.
 pub fn conform(
@@ -147,6 +153,7 @@ pub fn conform(
     extent: f64,
     limit: usize,
     casters: &[Caster],
+    covers: bool,
     two_sided: &dyn Fn(&Tri) -> bool,
 ) -> Option<(Vec<Tri>, ContactStats, Vec<Discontinuity>)> {
     let snap = SNAP * extent.max(f64::MIN_POSITIVE);
@@ -160,7 +167,13 @@ pub fn conform(
         .collect();
     let shadows = shadow_cuts(positions, tris, &planes, casters, two_sided, extent, snap);
     let mut cuts = shadows.segments;
-    let lines = shadows.lines;
+    let mut lines = shadows.lines;
+    let covered =
+        if covers { cover_cuts(positions, tris, &planes, two_sided, extent, snap) } else { ShadowCuts::default() };
+    for (cut, more) in cuts.iter_mut().zip(covered.segments) {
+        cut.extend(more);
+    }
+    lines.extend(covered.lines.iter().copied());
     for (a, b) in candidate_pairs(positions, tris, snap) {
         let (ta, tb) = (&tris[a], &tris[b]);
         let shared = ta.v.iter().filter(|v| tb.v.contains(v)).count();
@@ -194,8 +207,13 @@ pub fn conform(
         .collect();
 
     let region = regions(positions, tris, &planes, &seeds, snap);
-    let mut stats =
-        ContactStats { shadow_lines: lines.len(), shadows_skipped: shadows.skipped, ..ContactStats::default() };
+    let mut stats = ContactStats {
+        shadow_lines: lines.len() - covered.lines.len(),
+        shadows_skipped: shadows.skipped,
+        cover_lines: covered.lines.len(),
+        covers_skipped: covered.skipped > 0,
+        ..ContactStats::default()
+    };
     let mut out = Vec::with_capacity(tris.len() + 16 * cuts.iter().filter(|c| !c.is_empty()).count());
     let regions_count = region.iter().filter(|&&r| r != NO_REGION).map(|&r| r as usize + 1).max().unwrap_or(0);
     let mut members: Vec<Vec<usize>> = vec![Vec::new(); regions_count];
@@ -777,7 +795,7 @@ mod tests {
     fn a_box_on_a_floor_cuts_the_floor_along_its_footprint() {
         let (mut p, t) = floor_and_box([0.3, 0.2], [0.6, 0.7], 0.4);
         let before: f64 = t.iter().map(|t| area(&p, t)).sum();
-        let (out, stats, _) = conform(&mut p, &t, 2.0, usize::MAX, &[], &|_| false).expect("within the limit");
+        let (out, stats, _) = conform(&mut p, &t, 2.0, usize::MAX, &[], false, &|_| false).expect("within the limit");
         // Both floor triangles are cut (the footprint crosses their shared diagonal); the box's sides
         // only touch the floor along their own edges and stay whole.
         assert_eq!(stats.cut, 2, "{stats:?}");
@@ -812,7 +830,7 @@ mod tests {
         // A vertical plate at x = 0.45 reaching from below the floor to above it, inside it in z.
         quad(&mut p, [d(0.45, -0.3, 0.2), d(0.45, -0.3, 0.8), d(0.45, 0.5, 0.8), d(0.45, 0.5, 0.2)], 1, &mut t);
         let before: Vec<f64> = [0, 1].map(|s| t.iter().filter(|t| t.surface == s).map(|t| area(&p, t)).sum()).to_vec();
-        let (out, stats, _) = conform(&mut p, &t, 2.0, usize::MAX, &[], &|_| false).expect("within the limit");
+        let (out, stats, _) = conform(&mut p, &t, 2.0, usize::MAX, &[], false, &|_| false).expect("within the limit");
         assert_eq!(stats.cut, 4, "{stats:?}");
         for s in [0, 1] {
             let after: f64 = out.iter().filter(|t| t.surface == s).map(|t| area(&p, t)).sum();
@@ -847,7 +865,7 @@ mod tests {
         let d = |x: f64, y: f64, z: f64| DVec3::new(x, y, z);
         quad(&mut p, [d(0.45, -0.3, 0.05), d(0.45, -0.3, 0.35), d(0.45, 0.1, 0.35), d(0.45, 0.1, 0.05)], 2, &mut t);
         let before: f64 = t.iter().filter(|t| t.surface == 0).map(|t| area(&p, t)).sum();
-        let (out, stats, _) = conform(&mut p, &t, 2.0, usize::MAX, &[], &|_| false).expect("within the limit");
+        let (out, stats, _) = conform(&mut p, &t, 2.0, usize::MAX, &[], false, &|_| false).expect("within the limit");
         assert!(stats.cut >= 4, "{stats:?}");
         let after: f64 = out.iter().filter(|t| t.surface == 0).map(|t| area(&p, t)).sum();
         assert!((after - before).abs() < 1e-12);
@@ -868,7 +886,7 @@ mod tests {
             t.push(tri([q[0], q[1], q[2]], 0, &p));
             t.push(tri([q[0], q[2], q[3]], 0, &p));
         }
-        let (out, stats, _) = conform(&mut p, &t, 2.0, usize::MAX, &[], &|_| false).expect("within the limit");
+        let (out, stats, _) = conform(&mut p, &t, 2.0, usize::MAX, &[], false, &|_| false).expect("within the limit");
         assert_eq!(stats, ContactStats::default());
         assert_eq!(out.len(), t.len());
         assert_eq!(p.len(), 8);
@@ -877,6 +895,6 @@ mod tests {
     #[test]
     fn the_limit_is_honoured() {
         let (mut p, t) = floor_and_box([0.3, 0.2], [0.6, 0.7], 0.4);
-        assert!(conform(&mut p, &t, 2.0, t.len(), &[], &|_| false).is_none());
+        assert!(conform(&mut p, &t, 2.0, t.len(), &[], false, &|_| false).is_none());
     }
 }

@@ -13,6 +13,7 @@
 //! file's own normals agreeing), so light never bleeds across creases or between materials.
 
 pub mod contact;
+pub mod cover;
 pub mod refine;
 pub mod shadow;
 
@@ -175,6 +176,9 @@ pub struct Mesh {
     /// The hard shadow lines the input was cut along, kept so that further refinement smooths
     /// within their sides too.
     discontinuities: Vec<Discontinuity>,
+    /// If the input was cut along its covers' outlines: how far in front of an element (metres)
+    /// the back of a one-sided face buries it ([`cover::COVER_GAP`] of the extent).
+    cover_gap: Option<f64>,
     /// The refinement triangles behind `faces` (same order), kept for further refinement.
     tris: Vec<Tri>,
     /// The scene's textures, for element reflectance and emission (shared, not copied).
@@ -196,6 +200,9 @@ pub struct MeshSettings {
     /// Cut the input along the hard shadows of suns and point lights too, and smooth the display
     /// only within each side of them ([`shadow`]). Needs `contacts`.
     pub shadows: bool,
+    /// Cut the input along the outlines of covers (a light panel just below the ceiling) too, bury
+    /// what they cover and smooth the display within each side ([`cover`]). Needs `contacts`.
+    pub covers: bool,
 }
 
 /// A group of elements that would shoot more than this fraction of the scene's emitted power
@@ -215,7 +222,13 @@ pub const DEFAULT_ELEMENTS_PER_PATCH: usize = 16;
 
 impl MeshSettings {
     pub fn new(max_elements: usize) -> Self {
-        MeshSettings { max_elements, elements_per_patch: DEFAULT_ELEMENTS_PER_PATCH, contacts: true, shadows: true }
+        MeshSettings {
+            max_elements,
+            elements_per_patch: DEFAULT_ELEMENTS_PER_PATCH,
+            contacts: true,
+            shadows: true,
+            covers: true,
+        }
     }
 }
 
@@ -276,6 +289,7 @@ impl Mesh {
         let base: usize = tris.iter().map(side_count).sum();
 
         let mut lines = Vec::new();
+        let mut cover_gap = None;
         let (positions, tris, h, refine_stats) = if base >= settings.max_elements {
             if base > settings.max_elements {
                 warnings.push(format!(
@@ -304,12 +318,15 @@ impl Mesh {
             let casters = if settings.shadows { casters(scene) } else { Vec::new() };
             let attempts: Vec<&[Caster]> = if casters.is_empty() { vec![&[]] } else { vec![&casters, &[]] };
             let mut cut = None;
+            let mut shadows_dropped = false;
             for casters in attempts.into_iter().filter(|_| settings.contacts) {
                 let mut p = positions.clone();
                 // The triangulation crate asserts its own invariants; should one fail on some
                 // degenerate input, that input is meshed uncut rather than failing.
                 let done = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-                    contact::conform(&mut p, &tris, extent, settings.max_elements, casters, &|t| side_count(t) == 2)
+                    contact::conform(&mut p, &tris, extent, settings.max_elements, casters, settings.covers, &|t| {
+                        side_count(t) == 2
+                    })
                 }))
                 .ok()
                 .flatten();
@@ -319,15 +336,28 @@ impl Mesh {
                         break;
                     }
                 }
+                shadows_dropped |= !casters.is_empty();
             }
             let (positions, tris) = match cut {
                 Some((p, t, c, l)) => {
                     stats.contact = c;
                     lines = l;
+                    if settings.covers && !c.covers_skipped {
+                        cover_gap = Some(cover::COVER_GAP * extent);
+                    }
                     (p, t)
                 }
                 None => (positions, tris),
             };
+            if shadows_dropped || stats.contact.shadows_skipped > 0 {
+                let skipped = if shadows_dropped { casters.len() } else { stats.contact.shadows_skipped };
+                warnings.push(format!(
+                    "the hard shadows of {skipped} of the scene's {} sun(s) and point light(s) are not meshed to \
+                     (their lines would take more elements or time than the budget allows): their edges are only \
+                     as sharp as the elements there",
+                    casters.len()
+                ));
+            }
             // Each bisection halves an area: k elements per patch means patch edges √k times longer.
             let scale = (settings.elements_per_patch.max(1) as f64).sqrt();
             refine::to_budget(positions, tris, settings.max_elements, scale, &|t| side_count(t), interrupted)?
@@ -338,7 +368,7 @@ impl Mesh {
         stats.target_edge = h;
         stats.refine = refine_stats;
         let textures = std::sync::Arc::new(scene.textures.clone());
-        Ok(assemble(&scene.materials, textures, positions, tris, surfaces, lines, stats, extent, warnings))
+        Ok(assemble(&scene.materials, textures, positions, tris, surfaces, (lines, cover_gap), stats, extent, warnings))
     }
 
     /// A copy with every face that holds a marked element (one flag per element) bisected once,
@@ -365,7 +395,7 @@ impl Mesh {
             positions,
             tris,
             self.surfaces.clone(),
-            self.discontinuities.clone(),
+            (self.discontinuities.clone(), self.cover_gap),
             stats,
             self.extent,
             self.warnings.clone(),
@@ -375,6 +405,12 @@ impl Mesh {
     /// The hard shadow lines the input was cut along ([`shadow`]).
     pub fn discontinuities(&self) -> &[Discontinuity] {
         &self.discontinuities
+    }
+
+    /// How far in front of an element the back of a parallel one-sided face buries it, metres, if
+    /// the input was cut along its covers' outlines ([`cover`]).
+    pub fn cover_gap(&self) -> Option<f64> {
+        self.cover_gap
     }
 
     /// The scene's textures, which [`Material::textures`] index.
@@ -470,7 +506,7 @@ fn assemble(
     positions: Vec<DVec3>,
     tris: Vec<Tri>,
     surfaces: Vec<SurfaceInfo>,
-    discontinuities: Vec<Discontinuity>,
+    (discontinuities, cover_gap): (Vec<Discontinuity>, Option<f64>),
     stats: MeshStats,
     extent: f64,
     warnings: Vec<String>,
@@ -534,6 +570,7 @@ fn assemble(
         stats,
         warnings,
         discontinuities,
+        cover_gap,
         tris,
         textures,
     }
@@ -885,6 +922,84 @@ pub(crate) mod tests {
                 // Without the cut, elements straddle the footprint edges and only whole ones are buried.
                 assert!(buried < footprint * 0.99, "buried {buried} m², footprints {footprint} m²");
             }
+        }
+    }
+
+    /// The Cornell ceiling is cut along the outline of the light 1 mm below it: the ceiling
+    /// elements the light buries cover exactly the light's area, and their display values are
+    /// zero (the strip the camera sees through the gap is dark, as it is in a path tracer). With
+    /// meshing version 2's rules (no covers) elements straddle the outline instead.
+    #[test]
+    fn the_cornell_ceiling_is_meshed_to_the_light() {
+        let scene = crate::scene::load_slice(
+            crate::DEFAULT_SCENE,
+            &crate::scene::NoExternal,
+            "cornell.gltf",
+            &crate::scene::ImportLimits::default(),
+        )
+        .expect("the built-in scene loads");
+        let named = |n: &str| {
+            scene.surfaces.iter().position(|s| s.source.node.as_ref().is_some_and(|x| x.to_string().contains(n)))
+        };
+        let ceiling = named("ceiling").expect("a ceiling") as u32;
+        let light = named("light").expect("a light") as u32;
+        for covers in [true, false] {
+            let model = crate::model::Model::of(&scene, &MeshSettings { covers, ..MeshSettings::new(16_000) });
+            let mesh = &model.mesh;
+            let area = |s: u32| mesh.elements.iter().filter(|el| el.surface == s).map(|el| el.area).sum::<f64>();
+            let buried: Vec<usize> = (0..mesh.elements.len())
+                .filter(|&e| mesh.elements[e].surface == ceiling && model.accel.buried()[e])
+                .collect();
+            let buried_area: f64 = buried.iter().map(|&e| mesh.elements[e].area).sum();
+            if covers {
+                assert_eq!(mesh.stats.contact.cover_lines, 4, "{:?}", mesh.stats.contact);
+                assert!(mesh.cover_gap().is_some());
+                assert!(
+                    (buried_area - area(light)).abs() < 1e-9 * area(light),
+                    "buried {buried_area} m², light {} m²",
+                    area(light)
+                );
+                // Every ceiling element lit at 1, the buried ones' corners still show 0.
+                let values: Vec<crate::color::Radiosity> = (0..mesh.elements.len())
+                    .map(|e| crate::color::Radiosity(if model.accel.buried()[e] { Rgb::ZERO } else { Rgb::splat(1.0) }))
+                    .collect();
+                let corners = model.shading().corner_values(mesh, &values);
+                for &e in &buried {
+                    for k in 0..3 {
+                        assert_eq!(
+                            corners[mesh.corner_group[3 * e + k] as usize].0,
+                            Rgb::ZERO,
+                            "element {e} corner {k}"
+                        );
+                    }
+                }
+            } else {
+                assert_eq!(mesh.stats.contact.cover_lines, 0);
+                assert!(mesh.cover_gap().is_none());
+            }
+            // Ceiling elements with corners strictly inside and strictly outside the light's
+            // (axis-aligned) outline.
+            let lp = &scene.surfaces[light as usize].positions;
+            let (lo, hi) = lp.iter().fold((lp[0], lp[0]), |(lo, hi), &p| (lo.min(p), hi.max(p)));
+            let (lo, hi) = (lo.as_dvec3(), hi.as_dvec3());
+            let tol = 1e-6;
+            let straddling = (0..mesh.elements.len())
+                .filter(|&e| mesh.elements[e].surface == ceiling)
+                .filter(|&e| {
+                    let inside = mesh.faces[mesh.elements[e].face as usize].v.map(|v| {
+                        let p = mesh.positions[v as usize];
+                        if p.x > lo.x + tol && p.x < hi.x - tol && p.z > lo.z + tol && p.z < hi.z - tol {
+                            1
+                        } else if p.x < lo.x - tol || p.x > hi.x + tol || p.z < lo.z - tol || p.z > hi.z + tol {
+                            -1
+                        } else {
+                            0
+                        }
+                    });
+                    inside.contains(&1) && inside.contains(&-1)
+                })
+                .count();
+            assert_eq!(straddling == 0, covers, "{straddling} ceiling elements straddle the light's outline");
         }
     }
 }

@@ -130,18 +130,19 @@ pub(super) fn shadow_cuts(
                 (c.iter().fold(c[0], |m, &x| m.min(x)), c.iter().fold(c[0], |m, &x| m.max(x)))
             };
             for (r, (blo, bhi)) in boxes.iter().enumerate() {
-                if !(blo.cmple(hi).all() && lo.cmple(*bhi).all()) || !(two_sided(&tris[r]) || faces_source(r, *blo)) {
+                if !(blo.cmple(hi).all() && lo.cmple(*bhi).all()) {
+                    continue;
+                }
+                let tri = tris[r].v.map(|i| positions[i as usize]);
+                if !(two_sided(&tris[r]) || faces_source(r, (tri[0] + tri[1] + tri[2]) / 3.0)) {
                     continue;
                 }
                 let Some(line) = project(p, q, planes[r], caster, snap) else { continue };
-                let tri = tris[r].v.map(|i| positions[i as usize]);
                 let Some(seg) = clip_to_triangle(&tri, planes[r], line[0], line[1], snap) else { continue };
                 out.segments[r].push(seg);
                 let (a, b) =
                     if line[0].to_array() <= line[1].to_array() { (line[0], line[1]) } else { (line[1], line[0]) };
-                let key = [a, b].map(|x| x.to_array().map(|c| (c / quantum).round() as i64));
-                let key = [key[0][0], key[0][1], key[0][2], key[1][0], key[1][1], key[1][2]];
-                if seen.insert(key, ()).is_none() {
+                if seen.insert(line_key(a, b, quantum), ()).is_none() {
                     if let Some([a, b]) = clip_to_box(a, b, bounds) {
                         out.lines.push(Discontinuity { a, b, normal: planes[r].n });
                     }
@@ -150,6 +151,13 @@ pub(super) fn shadow_cuts(
         }
     }
     out
+}
+
+/// A key that two copies of one line share (its ends in either order, quantised to `quantum`).
+pub(super) fn line_key(a: DVec3, b: DVec3, quantum: f64) -> [i64; 6] {
+    let (a, b) = if a.to_array() <= b.to_array() { (a, b) } else { (b, a) };
+    let key = [a, b].map(|x| x.to_array().map(|c| (c / quantum).round() as i64));
+    [key[0][0], key[0][1], key[0][2], key[1][0], key[1][1], key[1][2]]
 }
 
 /// The shadow of segment `pq` cast by `caster` onto `plane`: the projection of the part of `pq` in
