@@ -101,7 +101,7 @@ fn default_settings_are_close_to_the_path_tracer() {
     // The accuracy target is 2 %; off the light the bound sits just above what seeds 0–2 measure
     // (README, accuracy), so a change that loses a tenth of a point fails here.
     assert!(all < 0.018, "all pixels: {all}");
-    assert!(off_light < 0.014, "pixels not seeing the light: {off_light}");
+    assert!(off_light < 0.0125, "pixels not seeing the light: {off_light}");
 }
 
 /// Relative L2 error over all pixels of `scenes/outdoor.gltf` (three blocks on a ground under a sun)
