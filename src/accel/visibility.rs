@@ -178,7 +178,9 @@ pub fn buried_elements(mesh: &Mesh, vis: &Visibility, interrupted: &(dyn Fn() ->
             if let Some(gap) = mesh.cover_gap() {
                 let covered = vis.first_hit(e.centroid, e.normal, e.normal).is_some_and(|(f, t)| {
                     let face = &mesh.faces[f];
-                    face.back == crate::mesh::NO_ELEMENT && face.normal.dot(e.normal) > 1.0 - 1e-9 && t <= gap
+                    face.back == crate::mesh::NO_ELEMENT
+                        && face.normal.dot(e.normal) > 1.0 - crate::mesh::cover::PARALLEL
+                        && t <= gap
                 });
                 if covered {
                     return true;

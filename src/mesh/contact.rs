@@ -192,7 +192,8 @@ pub fn conform(
     let seeds: Vec<bool> =
         cuts.iter().zip(tris).map(|(c, t)| !c.is_empty() || is_sliver(t.v.map(|i| positions[i as usize]))).collect();
     if !seeds.contains(&true) {
-        return Some((tris.to_vec(), ContactStats::default(), lines));
+        let stats = ContactStats { covers_skipped: covered.skipped > 0, ..ContactStats::default() };
+        return Some((tris.to_vec(), stats, lines));
     }
 
     // Segment ends on an input edge become shared edge points first, so that both triangles of

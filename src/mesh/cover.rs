@@ -29,12 +29,12 @@ use std::collections::HashMap;
 /// one-sided surface still covers it (half a centimetre in a one-metre room).
 pub const COVER_GAP: f64 = 5e-3;
 
-/// Most receiver × cover pairs tested; above it (two huge parallel tessellations a hair apart) the
-/// covers are left to the mesh as it is, and counted as skipped.
-const MAX_TESTS: usize = 20_000_000;
+/// Most pairs of parallel triangles a hair apart tested; above it (a finely tessellated rug on a
+/// finely tessellated floor) the covers are left to the mesh as it is, and counted as skipped.
+const MAX_TESTS: usize = 1_000_000;
 
 /// Parallel normals agree to this (cosine of the angle between them, from 1).
-const PARALLEL: f64 = 1e-9;
+pub const PARALLEL: f64 = 1e-9;
 
 /// Cuts of `tris` along the outlines of their covers (see the module docs). `planes` are the
 /// triangles' planes; `two_sided` says which triangles radiate from both sides (either side can be
@@ -66,27 +66,40 @@ pub(super) fn cover_cuts(
             .push((n.dot(positions[tris[i].v[0] as usize]), i as u32));
     }
     let corners = |t: usize| tris[t].v.map(|i| positions[i as usize]);
+    // Within a direction, runs of coplanar triangles (offsets within `snap`); every receiver of
+    // one run is paired with every triangle of each run within the gap. Classes in key order and
+    // pairs sorted, so the cuts (and the mesh) do not depend on hashing.
+    let mut classes: Vec<_> = classes.into_iter().filter(|(_, m)| m.len() > 1).collect();
+    classes.sort_unstable_by_key(|(k, _): &([i64; 3], _)| *k);
     let mut pairs: Vec<(u32, u32)> = Vec::new();
     let mut tests = 0usize;
-    for members in classes.values_mut() {
-        if members.len() < 2 {
-            continue;
+    for (_, members) in &mut classes {
+        members.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+        let mut runs: Vec<&[(f64, u32)]> = Vec::new();
+        let mut start = 0;
+        for i in 1..=members.len() {
+            if i == members.len() || members[i].0 - members[start].0 > snap {
+                runs.push(&members[start..i]);
+                start = i;
+            }
         }
-        members.sort_unstable_by(|a, b| a.0.total_cmp(&b.0));
-        for (n, &(d, r)) in members.iter().enumerate() {
-            for &(dc, c) in members[n + 1..].iter().take_while(|(dc, _)| dc - d <= gap + snap) {
-                tests += 1;
+        for (k, a) in runs.iter().enumerate() {
+            for b in runs[k + 1..].iter().take_while(|b| b[0].0 - a[0].0 <= gap + snap) {
+                tests = tests.saturating_add(a.len().saturating_mul(b.len()));
                 if tests > MAX_TESTS {
                     out.skipped = 1;
                     return out;
                 }
-                if dc - d > snap {
-                    pairs.push((r, c));
-                    pairs.push((c, r));
+                for &(_, r) in a.iter() {
+                    for &(_, c) in b.iter() {
+                        pairs.push((r, c));
+                        pairs.push((c, r));
+                    }
                 }
             }
         }
     }
+    pairs.sort_unstable();
     if pairs.is_empty() {
         return out;
     }

@@ -173,8 +173,8 @@ pub struct Mesh {
     pub extent: f64,
     pub stats: MeshStats,
     pub warnings: Vec<String>,
-    /// The hard shadow lines the input was cut along, kept so that further refinement smooths
-    /// within their sides too.
+    /// The hard shadow lines and cover outlines the input was cut along, kept so that further
+    /// refinement smooths within their sides too.
     discontinuities: Vec<Discontinuity>,
     /// If the input was cut along its covers' outlines: how far in front of an element (metres)
     /// the back of a one-sided face buries it ([`cover::COVER_GAP`] of the extent).
@@ -402,7 +402,7 @@ impl Mesh {
         )
     }
 
-    /// The hard shadow lines the input was cut along ([`shadow`]).
+    /// The hard shadow lines ([`shadow`]) and cover outlines ([`cover`]) the input was cut along.
     pub fn discontinuities(&self) -> &[Discontinuity] {
         &self.discontinuities
     }
