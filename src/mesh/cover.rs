@@ -119,7 +119,8 @@ pub(super) fn cover_cuts(
     let mut seen: HashMap<[i64; 6], ()> = HashMap::new();
     let quantum = (snap * 1e3).max(f64::MIN_POSITIVE);
     for (r, c) in pairs.into_iter().map(|(r, c)| (r as usize, c as usize)) {
-        if two_sided(&tris[c]) {
+        // The classes only narrow the search: parallel is checked here.
+        if two_sided(&tris[c]) || planes[c].n.dot(planes[r].n).abs() <= 1.0 - PARALLEL {
             continue;
         }
         let rt = corners(r);
@@ -212,5 +213,40 @@ mod tests {
             positions.iter().map(|p| if p.y < 1.0 { DVec3::new(p.x, 0.9, p.z) } else { *p }).collect();
         let planes: Vec<Plane> = tris.iter().map(|t| plane_of(t.v.map(|i| far[i as usize]))).collect();
         assert!(cover_cuts(&far, &tris, &planes, &|_| false, 3f64.sqrt(), 1e-7).lines.is_empty());
+        // The gap is a fraction of the extent: at 8 mm the panel covers a ceiling of a 2 m scene
+        // (gap 1 cm), at 12 mm it does not.
+        for (drop, covers) in [(8e-3, true), (12e-3, false)] {
+            let moved: Vec<DVec3> =
+                positions.iter().map(|p| if p.y < 1.0 { DVec3::new(p.x, 1.0 - drop, p.z) } else { *p }).collect();
+            let planes: Vec<Plane> = tris.iter().map(|t| plane_of(t.v.map(|i| moved[i as usize]))).collect();
+            assert_eq!(!cover_cuts(&moved, &tris, &planes, &|_| false, 2.0, 1e-7).lines.is_empty(), covers, "{drop}");
+        }
+    }
+
+    /// A two-sided sheet facing up, and under it a panel facing down (its back toward the sheet's
+    /// back): the sheet's underside is covered, whatever the signs of the two normals; one-sided,
+    /// the sheet's underside does not radiate and nothing is cut.
+    #[test]
+    fn a_two_sided_sheet_is_covered_from_behind() {
+        let y = 1.0 - 1e-3;
+        let positions = vec![
+            DVec3::new(0.0, 1.0, 0.0),
+            DVec3::new(1.0, 1.0, 1.0),
+            DVec3::new(1.0, 1.0, 0.0),
+            DVec3::new(0.0, 1.0, 1.0),
+            DVec3::new(0.3, y, 0.3),
+            DVec3::new(0.7, y, 0.3),
+            DVec3::new(0.7, y, 0.7),
+            DVec3::new(0.3, y, 0.7),
+        ];
+        let tri = |v: [u32; 3], surface: u32| Tri::new(v, [glam::Vec3::ZERO; 3], surface, [[glam::Vec2::ZERO; 3]; 2]);
+        let tris = vec![tri([0, 1, 2], 0), tri([0, 3, 1], 0), tri([4, 5, 6], 1), tri([4, 6, 7], 1)];
+        let planes: Vec<Plane> = tris.iter().map(|t| plane_of(t.v.map(|i| positions[i as usize]))).collect();
+        assert!(planes[..2].iter().all(|p| p.n.y > 0.99) && planes[2..].iter().all(|p| p.n.y < -0.99));
+        let sheet_two_sided = |t: &Tri| t.surface == 0;
+        let cuts = cover_cuts(&positions, &tris, &planes, &sheet_two_sided, 3f64.sqrt(), 1e-7);
+        assert_eq!(cuts.lines.len(), 4, "{:?}", cuts.lines);
+        assert!(cuts.segments[0].len() + cuts.segments[1].len() >= 4);
+        assert!(cover_cuts(&positions, &tris, &planes, &|_| false, 3f64.sqrt(), 1e-7).lines.is_empty());
     }
 }
