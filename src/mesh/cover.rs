@@ -21,7 +21,7 @@
 
 use super::contact::{clip_to_triangle, Plane};
 use super::refine::Tri;
-use super::shadow::{line_key, Discontinuity, ShadowCuts};
+use super::shadow::{edge_faces, line_key, Discontinuity, ShadowCuts};
 use glam::DVec3;
 use std::collections::HashMap;
 
@@ -105,13 +105,7 @@ pub(super) fn cover_cuts(
     }
     // Which edges end a planar piece: an edge is an outline of a cover unless every face on it
     // lies in the cover's plane.
-    let mut edges: HashMap<(u32, u32), Vec<u32>> = HashMap::new();
-    for (i, t) in tris.iter().enumerate() {
-        for k in 0..3 {
-            let (a, b) = (t.v[k], t.v[(k + 1) % 3]);
-            edges.entry((a.min(b), a.max(b))).or_default().push(i as u32);
-        }
-    }
+    let edges = edge_faces(tris);
     let coplanar = |a: usize, b: usize| {
         planes[a].n.dot(planes[b].n) > 1.0 - PARALLEL
             && corners(b).iter().all(|x| (planes[a].n.dot(*x) - planes[a].d).abs() <= snap)

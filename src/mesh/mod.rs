@@ -877,20 +877,28 @@ pub(crate) mod tests {
         assert_eq!(groups_at(DVec3::new(0.0, 1.0, 0.0)), 2);
     }
 
-    /// The Cornell floor is cut along both blocks' footprints: the floor elements the blocks bury
-    /// cover exactly the footprints, and none is half under a block.
-    #[test]
-    fn the_cornell_floor_is_meshed_to_the_blocks() {
-        let scene = crate::scene::load_slice(
+    /// The built-in Cornell box.
+    fn cornell() -> Scene {
+        crate::scene::load_slice(
             crate::DEFAULT_SCENE,
             &crate::scene::NoExternal,
             "cornell.gltf",
             &crate::scene::ImportLimits::default(),
         )
-        .expect("the built-in scene loads");
-        let named = |n: &str| {
-            scene.surfaces.iter().position(|s| s.source.node.as_ref().is_some_and(|x| x.to_string().contains(n)))
-        };
+        .expect("the built-in scene loads")
+    }
+
+    /// The first surface whose glTF node's name contains `n`.
+    fn surface_named(scene: &Scene, n: &str) -> Option<usize> {
+        scene.surfaces.iter().position(|s| s.source.node.as_ref().is_some_and(|x| x.to_string().contains(n)))
+    }
+
+    /// The Cornell floor is cut along both blocks' footprints: the floor elements the blocks bury
+    /// cover exactly the footprints, and none is half under a block.
+    #[test]
+    fn the_cornell_floor_is_meshed_to_the_blocks() {
+        let scene = cornell();
+        let named = |n: &str| surface_named(&scene, n);
         let floor = named("floor").expect("a floor") as u32;
         // Footprint area of each block: its vertices at floor height, in angular order.
         let mut footprint = 0.0;
@@ -931,16 +939,8 @@ pub(crate) mod tests {
     /// meshing version 2's rules (no covers) elements straddle the outline instead.
     #[test]
     fn the_cornell_ceiling_is_meshed_to_the_light() {
-        let scene = crate::scene::load_slice(
-            crate::DEFAULT_SCENE,
-            &crate::scene::NoExternal,
-            "cornell.gltf",
-            &crate::scene::ImportLimits::default(),
-        )
-        .expect("the built-in scene loads");
-        let named = |n: &str| {
-            scene.surfaces.iter().position(|s| s.source.node.as_ref().is_some_and(|x| x.to_string().contains(n)))
-        };
+        let scene = cornell();
+        let named = |n: &str| surface_named(&scene, n);
         let ceiling = named("ceiling").expect("a ceiling") as u32;
         let light = named("light").expect("a light") as u32;
         for covers in [true, false] {

@@ -75,14 +75,7 @@ pub(super) fn shadow_cuts(
     if casters.is_empty() || tris.is_empty() {
         return out;
     }
-    let mut edges: HashMap<(u32, u32), Vec<u32>> = HashMap::new();
-    for (i, t) in tris.iter().enumerate() {
-        for k in 0..3 {
-            let (a, b) = (t.v[k], t.v[(k + 1) % 3]);
-            edges.entry((a.min(b), a.max(b))).or_default().push(i as u32);
-        }
-    }
-    let mut edges: Vec<((u32, u32), Vec<u32>)> = edges.into_iter().collect();
+    let mut edges: Vec<((u32, u32), Vec<u32>)> = edge_faces(tris).into_iter().collect();
     edges.sort_unstable_by_key(|e| e.0);
     let boxes: Vec<(DVec3, DVec3)> = tris
         .iter()
@@ -151,6 +144,18 @@ pub(super) fn shadow_cuts(
         }
     }
     out
+}
+
+/// The triangles on each edge of the welded input, by edge (its two vertex ids, lower first).
+pub(super) fn edge_faces(tris: &[Tri]) -> HashMap<(u32, u32), Vec<u32>> {
+    let mut edges: HashMap<(u32, u32), Vec<u32>> = HashMap::new();
+    for (i, t) in tris.iter().enumerate() {
+        for k in 0..3 {
+            let (a, b) = (t.v[k], t.v[(k + 1) % 3]);
+            edges.entry((a.min(b), a.max(b))).or_default().push(i as u32);
+        }
+    }
+    edges
 }
 
 /// A key that two copies of one line share (its ends in either order, quantised to `quantum`).
