@@ -133,8 +133,7 @@ pub(super) fn shadow_cuts(
                 let Some(line) = project(p, q, planes[r], caster, snap) else { continue };
                 let Some(seg) = clip_to_triangle(&tri, planes[r], line[0], line[1], snap) else { continue };
                 out.segments[r].push(seg);
-                let (a, b) =
-                    if line[0].to_array() <= line[1].to_array() { (line[0], line[1]) } else { (line[1], line[0]) };
+                let (a, b) = ordered(line[0], line[1]);
                 if seen.insert(line_key(a, b, quantum), ()).is_none() {
                     if let Some([a, b]) = clip_to_box(a, b, bounds) {
                         out.lines.push(Discontinuity { a, b, normal: planes[r].n });
@@ -158,9 +157,18 @@ pub(super) fn edge_faces(tris: &[Tri]) -> HashMap<(u32, u32), Vec<u32>> {
     edges
 }
 
+/// A segment's ends in a fixed order (lexicographic), whichever way it was found.
+fn ordered(a: DVec3, b: DVec3) -> (DVec3, DVec3) {
+    if a.to_array() <= b.to_array() {
+        (a, b)
+    } else {
+        (b, a)
+    }
+}
+
 /// A key that two copies of one line share (its ends in either order, quantised to `quantum`).
 pub(super) fn line_key(a: DVec3, b: DVec3, quantum: f64) -> [i64; 6] {
-    let (a, b) = if a.to_array() <= b.to_array() { (a, b) } else { (b, a) };
+    let (a, b) = ordered(a, b);
     let key = [a, b].map(|x| x.to_array().map(|c| (c / quantum).round() as i64));
     [key[0][0], key[0][1], key[0][2], key[1][0], key[1][1], key[1][2]]
 }
