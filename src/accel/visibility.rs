@@ -43,11 +43,13 @@ pub struct Visibility {
 
 impl Visibility {
     pub fn new(mesh: &Mesh) -> Self {
-        let origin = if mesh.positions.is_empty() {
-            DVec3::ZERO
-        } else {
-            mesh.positions.iter().copied().sum::<DVec3>() / mesh.positions.len() as f64
-        };
+        // The centre of the faces' bounding box, not the mean of all positions: meshing can leave
+        // positions no face uses (a cut's end point projected far away), and one such point a few
+        // hundred kilometres off moved the mean far enough that f32 rounding put rays behind the
+        // faces they start on, burying elements in the open.
+        let mut b = crate::scene::Bounds::empty();
+        mesh.faces.iter().flat_map(|f| f.v).for_each(|i| b.grow(mesh.positions[i as usize]));
+        let origin = if mesh.faces.is_empty() { DVec3::ZERO } else { b.center() };
         let local = |i: u32| Vec3A::from((mesh.positions[i as usize] - origin).as_vec3());
         let tris: Vec<Triangle> =
             mesh.faces.iter().map(|f| Triangle { v0: local(f.v[0]), v1: local(f.v[1]), v2: local(f.v[2]) }).collect();
@@ -246,6 +248,44 @@ mod tests {
         assert!(v.clear(DVec3::new(-1.0, 1.5, 0.5), n, DVec3::new(1.0, 1.5, 0.5), n));
         // Points on the wall itself see each other along it (the wall does not block its own plane).
         assert!(v.clear(DVec3::new(0.0, 0.2, 0.2), DVec3::X, DVec3::new(1.0, 0.8, 0.8), DVec3::Z));
+    }
+
+    /// A position no face uses, however far away, changes nothing: every ray from a lone (tilted)
+    /// wall's front escapes. With the origin at the mean of all positions, a point 10⁶ m off moved
+    /// it some 10⁴ m away, where f32 rounds to millimetres and rays start behind their own face.
+    #[test]
+    fn an_unused_far_position_does_not_move_rays_onto_their_own_faces() {
+        let mut s = Scene::new();
+        let m = s.add_material(Material {
+            source: None,
+            reflectance: Rgb::splat(0.5),
+            emission: Radiance::default(),
+            double_sided: false,
+            textures: Default::default(),
+        });
+        // The plane x = 0.1 y + 0.03 z: no coordinate is shared by all its points.
+        let p = vec![
+            Vec3::new(0.0, 0.0, 0.0),
+            Vec3::new(0.1, 1.0, 0.0),
+            Vec3::new(0.13, 1.0, 1.0),
+            Vec3::new(0.03, 0.0, 1.0),
+        ];
+        s.add_surface("wall", m, p, vec![[0, 2, 1], [0, 3, 2]]).unwrap();
+        let mut mesh = Mesh::build(&s, &MeshSettings::new(50));
+        mesh.positions.push(DVec3::new(1e6, 0.0, -1e6));
+        let v = Visibility::new(&mesh);
+        let stuck: Vec<_> = mesh
+            .elements
+            .iter()
+            .filter(|e| {
+                let (tx, ty) = e.normal.any_orthonormal_pair();
+                [e.normal, (e.normal + tx * 2.0).normalize(), (e.normal - ty * 3.0).normalize()]
+                    .iter()
+                    .any(|&d| !v.escapes(e.centroid, e.normal, d))
+            })
+            .map(|e| e.centroid)
+            .collect();
+        assert!(stuck.is_empty(), "{} of {} elements hit the wall they stand on", stuck.len(), mesh.elements.len());
     }
 
     /// Segments through the wall's edges and vertices, straight and slanted, are blocked. With
