@@ -102,7 +102,8 @@ pub struct Report {
     pub image: ImageReport,
     pub scene: SceneReport,
     pub energy: EnergyReport,
-    /// Irradiance the displayed images add for not-yet-shot light (ambient term), W/m² RGB.
+    /// Irradiance the displayed images add for not-yet-shot light (ambient term), W/m² RGB: its
+    /// mean over the surface area (the display spreads it where light has been landing).
     pub ambient_irradiance: [f64; 3],
     /// Largest Σ_j F_ij of any shot (≤ 1; 1 in a closed scene).
     pub max_row_sum: f64,

@@ -26,10 +26,19 @@
 //! the inputs: the shooter is the first maximum in element order and every sum runs in a fixed
 //! order.
 //!
-//! The ambient term (Cohen et al. 1988) makes unconverged states displayable: the unshot power is
-//! assumed spread evenly and bounced with the area-mean reflectance. For open scenes it uses the
-//! measured fraction `f` of shot power that landed on elements, so that `H_amb = f U / A / (1 −
-//! f ρ̄)` instead of assuming a closed room.
+//! The ambient term (Cohen et al. 1988) makes unconverged states displayable: the unshot power
+//! `U` is bounced with the area-mean reflectance, so that `f U / (1 − f ρ̄)` more power (W) will
+//! land, where `f` is the measured fraction of shot power that landed on elements (an open scene
+//! loses the rest). Cohen et al. spread it evenly: `H_amb = f U / A / (1 − f ρ̄)` (W/m²). Where it
+//! lands is better told by where reflected light has been landing: a block face that sees only
+//! dim surfaces gets a small share of what is still to come, and the even spread showed it a few
+//! per cent too bright once most light was shot. So the display adds `(1 − β) H_amb + β H_j` per
+//! channel, where `H_j` spreads the same power as the landings so far did: the first landing of
+//! the emitters' unshot power `f U_e` as their shots have landed, and the first landing of the
+//! rest `f (U − U_e)` and every later bounce `f U / (1 − f ρ̄) − f U` as shots of reflected light
+//! have (`H_j = Σ P_s Φ_sj / (A_j Σ_k Φ_sk)` over the two shapes `s`, with `Φ_sj` the power that
+//! shots of that kind brought to `j`). Both agree in total; the shaped one rests on the few shots
+//! made early on, so `β` grows as the solve converges ([`ambient_shape`]).
 
 use crate::cancel::{CancelToken, Interrupt, Interrupted};
 use crate::color::{Irradiance, Power, Radiosity, Rgb};
@@ -45,6 +54,15 @@ use std::time::{Duration, Instant};
 /// Default stopping threshold: unshot power below 1 % of the emitted power. The ambient term covers
 /// the rest for display (README, "Accuracy" and "Benchmark", for what going further buys).
 pub const DEFAULT_THRESHOLD: f64 = 1e-2;
+/// How much of the ambient term follows where reflected light has landed rather than spreading
+/// evenly (see the module docs), given the unshot fraction `u`: `β = 1 − 3u`, clamped to `0..=1`.
+/// The slope comes from the Cornell box at four stages of one solve, against the path tracer
+/// (README, "Accuracy"; the shape of reflected light alone): the best `β` was about 0.25 at 25 %
+/// unshot, 0.5–0.75 at 5 %, 0.75–1 at 2 % and 1 at the default threshold.
+pub fn ambient_shape(unshot_fraction: f64) -> f64 {
+    (1.0 - 3.0 * unshot_fraction).clamp(0.0, 1.0)
+}
+
 /// Default hemicube resolution (pixels along the top face's edge).
 pub const DEFAULT_HEMICUBE: usize = 128;
 
@@ -234,7 +252,7 @@ pub struct Solution {
     pub progress: Progress,
     pub stop: StopReason,
     pub energy: Energy,
-    /// Irradiance added by the ambient term for display, W/m².
+    /// Irradiance added by the ambient term for display, W/m²: its mean over the elements' area.
     pub ambient: Irradiance,
 }
 
@@ -282,6 +300,12 @@ pub struct Solver<'m> {
     max_row_sum: f64,
     /// The power and coverage of the last shot (its row is `row`).
     last: Option<(Power, Coverage)>,
+    /// Per element, the power that shots of emitting patches ([`Landed::Direct`]) and of the rest
+    /// ([`Landed::Reflected`]) brought to it so far (before its reflectance), W per channel: the
+    /// ambient term's shapes. f32: a display estimate, and 24 bytes an element.
+    landed: Vec<[[f32; 3]; 2]>,
+    /// Per patch, whether a member emits.
+    patch_emits: Vec<bool>,
 }
 
 /// How a patch shot looks: the solver's shot number it was drawn for (its identity), its eye (a
@@ -317,6 +341,10 @@ impl<'m> Solver<'m> {
             Rgb::ZERO
         };
         let omega = settings.overshoot.unwrap_or_else(|| overshoot_for(mean_reflectance)).clamp(1.0, 1.9);
+        let mut patch_emits = vec![false; mesh.patches.len()];
+        for e in mesh.elements.iter().filter(|e| e.emission.sum() > 0.0) {
+            patch_emits[e.patch.index()] = true;
+        }
         Solver {
             model,
             patch_rows: settings.form_factors.source(model, settings.hemicube),
@@ -345,6 +373,8 @@ impl<'m> Solver<'m> {
             elapsed: Duration::ZERO,
             max_row_sum: 0.0,
             last: None,
+            landed: vec![[[0.0; 3]; 2]; mesh.elements.len()],
+            patch_emits,
         }
     }
 
@@ -412,27 +442,76 @@ impl<'m> Solver<'m> {
         self.omega
     }
 
-    /// Irradiance the ambient term adds, W/m² per channel.
+    /// Irradiance the ambient term adds, W/m² per channel: its mean over the elements' area (the
+    /// display spreads it by [`ambient_shape`]).
     pub fn ambient(&self) -> Irradiance {
         if self.total_area <= 0.0 {
             return Irradiance::ZERO;
         }
-        // Fraction of shot power that lands on elements; before any shot assume a closed scene.
-        let f = if self.shot_scalar > 0.0 { (self.landed_scalar / self.shot_scalar).clamp(0.0, 1.0) } else { 1.0 };
+        let f = self.landed_fraction();
         // A closed scene whose every surface reflects a channel fully has no finite bounce sum;
         // capping it at a million interreflections keeps the display finite (and 0 × ∞ from NaN).
         let bounce = self.mean_reflectance.map(|r| 1.0 / (1.0 - f * r).max(1e-6));
         Irradiance(self.energy.unshot.0 * bounce * (f / self.total_area))
     }
 
-    /// Radiosity for display: `B_j + ρ_j H_amb` (the stored B is not changed).
+    /// Fraction of shot power that lands on elements; before any shot a closed scene is assumed.
+    fn landed_fraction(&self) -> f64 {
+        if self.shot_scalar > 0.0 {
+            (self.landed_scalar / self.shot_scalar).clamp(0.0, 1.0)
+        } else {
+            1.0
+        }
+    }
+
+    /// Radiosity for display: `B_j + ρ_j H_j`, with `H_j` the ambient term's irradiance at `j`
+    /// (module docs); the stored B is not changed.
     pub fn display_radiosity(&self) -> Vec<Radiosity> {
-        let amb = self.ambient();
+        let amb = self.ambient().0;
+        let beta = ambient_shape(self.unshot_fraction());
+        // The power still to land (W), split by the shape it lands in: the emitters' unshot power
+        // lands first where their shots did; the rest, and every bounce after, where reflected
+        // light did.
+        let f = self.landed_fraction();
+        let to_land = amb * self.total_area;
+        let emitters = self.unshot.iter().zip(&self.patch_emits).filter(|e| *e.1).fold(Power::ZERO, |a, e| a + *e.0);
+        let direct = emitters.0 * f;
+        let parts = [direct, to_land - direct];
+        // Take-backs can leave a tally a rounding below zero; it then gets no share.
+        let tally = |e: &[[f32; 3]; 2], s: usize| Rgb::from_array(e[s].map(|c| f64::from(c).max(0.0)));
+        let mut totals = [Rgb::ZERO; 2];
+        for e in &self.landed {
+            for (s, t) in totals.iter_mut().enumerate() {
+                *t += tally(e, s);
+            }
+        }
+        // Per shape and channel, W/m² per W landed; a part whose shape has no landings yet is
+        // spread evenly instead.
+        let mut even = amb * (1.0 - beta);
+        let mut per_landed = [Rgb::ZERO; 2];
+        for s in 0..2 {
+            for c in 0..3 {
+                let (part, total) = (parts[s].to_array()[c], totals[s].to_array()[c]);
+                if total > 0.0 {
+                    per_landed[s] = set(per_landed[s], c, beta * part / total);
+                } else {
+                    even = set(even, c, even.to_array()[c] + beta * part / self.total_area);
+                }
+            }
+        }
         // Overshooting can leave a value briefly below its final one; never show light below zero.
         self.radiosity
             .iter()
             .zip(&self.model.mesh.elements)
-            .map(|(&b, e)| (b + amb.reflected(e.reflectance)).map(|c| c.max(0.0)))
+            .zip(&self.landed)
+            .map(|((&b, e), landed)| {
+                let shaped = if e.area > 0.0 {
+                    (per_landed[0] * tally(landed, 0) + per_landed[1] * tally(landed, 1)) / e.area
+                } else {
+                    Rgb::ZERO
+                };
+                (b + Irradiance(even + shaped).reflected(e.reflectance)).map(|c| c.max(0.0))
+            })
             .collect()
     }
 
@@ -651,7 +730,8 @@ impl<'m> Solver<'m> {
         };
         let cov = self.patch_rows.fill(self.model, &patch_shot, &mut self.row, interrupted)?;
         self.unshot[i] -= shot;
-        self.distribute(shot, cov);
+        let kind = if self.patch_emits[i] { Landed::Direct } else { Landed::Reflected };
+        self.distribute(shot, cov, Some(kind));
         self.count_landed(shot, cov);
         self.max_row_sum = self.max_row_sum.max(cov.elements);
         self.patch_shots[i] += 1;
@@ -694,7 +774,7 @@ impl<'m> Solver<'m> {
     pub fn shoot_light(&mut self, k: usize, interrupted: Interrupt<'_>) -> Result<Coverage, Interrupted> {
         let cov = self.light_rows.fill(self.model, &LightShot { light: k }, &mut self.row, interrupted)?;
         let shot = std::mem::take(&mut self.light_unshot[k]);
-        self.distribute(shot, cov);
+        self.distribute(shot, cov, None);
         self.count_landed(shot, cov);
         Ok(cov)
     }
@@ -706,7 +786,7 @@ impl<'m> Solver<'m> {
         self.sun_pending[k] = false;
         let shot = self.sun_rows.delivered();
         self.emit(shot);
-        self.distribute(shot, cov);
+        self.distribute(shot, cov, None);
         Ok(cov)
     }
 
@@ -716,7 +796,7 @@ impl<'m> Solver<'m> {
         self.sky_pending = false;
         let shot = self.sky_rows.delivered();
         self.emit(shot);
-        self.distribute(shot, cov);
+        self.distribute(shot, cov, None);
         Ok(cov)
     }
 
@@ -739,7 +819,8 @@ impl<'m> Solver<'m> {
     /// keeps `ΔΦ_j = ρ_j shot F_j` as radiosity and as unshot power of its patch, and the ledger
     /// books what was shot, reflected on, absorbed (`(1 − ρ_j)` of what landed, and what hit
     /// non-radiating backs) and escaped. The shooter's own unshot power is the caller's to reduce.
-    fn distribute(&mut self, shot: Power, cov: Coverage) {
+    /// A patch's shot is also tallied per receiver, by `kind`, for the ambient term's shapes.
+    fn distribute(&mut self, shot: Power, cov: Coverage, kind: Option<Landed>) {
         let (mesh, accel) = (&self.model.mesh, &self.model.accel);
         let mut reflected = Power::ZERO;
         for &(j, f) in &self.row {
@@ -750,6 +831,12 @@ impl<'m> Solver<'m> {
                 continue;
             }
             let recv = &mesh.elements[j.index()];
+            if let Some(kind) = kind {
+                let tally = &mut self.landed[j.index()][kind as usize];
+                for (t, p) in tally.iter_mut().zip((shot.0 * f).to_array()) {
+                    *t += p as f32;
+                }
+            }
             let gained = shot.scaled(recv.reflectance) * f;
             self.radiosity[j.index()] += gained.per_area(recv.area);
             self.unshot[recv.patch.index()] += gained;
@@ -830,6 +917,22 @@ impl<'m> Solver<'m> {
         let coplanar = members.iter().all(|&e| mesh.elements[e as usize].normal.dot(patch.normal) > COPLANAR_COS);
         (el.centroid + (q - el.centroid) * JITTER_SHRINK, if coplanar { patch.normal } else { el.normal })
     }
+}
+
+/// Which of the ambient term's shapes a patch's shot lands in.
+#[derive(Clone, Copy, Debug)]
+enum Landed {
+    /// A shot of a patch with an emitting member.
+    Direct = 0,
+    /// A shot of a patch that emits nothing: reflected light.
+    Reflected = 1,
+}
+
+/// `v` with channel `c` replaced by `x`.
+fn set(v: Rgb, c: usize, x: f64) -> Rgb {
+    let mut a = v.to_array();
+    a[c] = x;
+    Rgb::from_array(a)
 }
 
 /// The last shot a solver made: the power it handed out (W), where that went, and its row.

@@ -48,9 +48,11 @@ fn plate_errors(perpendicular: bool, settings: &Settings) -> (f64, f64, Solved) 
 /// +0.57 % on the perpendicular ones).
 #[test]
 fn plates_at_the_defaults_match_the_closed_form() {
-    // Measured −0.075 % and −0.070 % shown (−0.095 % and −0.140 % solved: the unshot remainder is
-    // the ambient term's to show); the bound is the target.
-    for (perpendicular, bound) in [(false, 0.001), (true, 0.001)] {
+    // Measured +0.040 % and +0.003 % shown (−0.096 % and −0.142 % solved: the unshot remainder is
+    // the ambient term's to show). Spread evenly, the ambient term showed −0.075 % and −0.070 %:
+    // half of it went to the black emitter, where the emitter's own unshot light never lands. The
+    // target is ±0.1 %; the bound sits between the two.
+    for (perpendicular, bound) in [(false, 0.0006), (true, 0.0006)] {
         let (raw, shown, solved) = plate_errors(perpendicular, &Settings::default());
         let s = &solved.solution;
         let net = s.energy.unshot.sum() / s.energy.emitted.sum();
