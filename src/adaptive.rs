@@ -61,6 +61,7 @@ impl AdaptiveSettings {
             contacts: uniform.contacts,
             shadows: uniform.shadows,
             covers: uniform.covers,
+            penumbrae: uniform.penumbrae,
         }
     }
 }

@@ -100,7 +100,7 @@ pub fn prepare(
     let t = Instant::now();
     let mut settings = settings.clone();
     // The meshing rules in force, as a stored job writes them (so a later server rebuilds its mesh).
-    settings.meshing.get_or_insert(crate::settings::MESHING);
+    settings.meshing.get_or_insert(crate::settings::DEFAULT_MESHING);
     let (mut plan_seconds, mut pilot_model) = (0.0, None);
     let plan = if settings.plans_for_time() {
         let light = |model: &mut Model| {

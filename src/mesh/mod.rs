@@ -203,7 +203,22 @@ pub struct MeshSettings {
     /// Cut the input along the outlines of covers (a light panel just below the ceiling) too, bury
     /// what they cover and smooth the display within each side ([`cover`]). Needs `contacts`.
     pub covers: bool,
+    /// Cut the input along the shadows that the corners of strong emitting triangles throw too
+    /// (the bounds of their penumbrae, [`shadow::Caster::Corner`]; smoothing goes across them).
+    /// Needs `contacts` and `shadows`. Off unless asked for (meshing version 4 is not the
+    /// default: [`crate::settings::DEFAULT_MESHING`]).
+    pub penumbrae: bool,
 }
+
+/// An emitting input triangle casts penumbra lines from its corners if it emits at least this
+/// fraction of the power all input triangles emit: the Cornell light's two triangles hold half
+/// each, while a tessellated glowing object spreads its power over many weak triangles whose
+/// lines would only cost elements.
+pub const PENUMBRA_EMITTER: f64 = 0.05;
+
+/// At most this many corners cast penumbra lines (the strongest triangles' first): each is a point
+/// caster of its own, with the cost of one point light.
+pub const MAX_PENUMBRA_CORNERS: usize = 16;
 
 /// A group of elements that would shoot more than this fraction of the scene's emitted power
 /// shoots element by element instead. Such a shot carries the direct light that decides the
@@ -228,6 +243,7 @@ impl MeshSettings {
             contacts: true,
             shadows: true,
             covers: true,
+            penumbrae: false,
         }
     }
 }
@@ -315,7 +331,11 @@ impl Mesh {
             }
             // Element edges on every contact line and hard shadow line first, unless that alone
             // would fill the budget; then contact lines only.
-            let casters = if settings.shadows { casters(scene) } else { Vec::new() };
+            let mut casters = if settings.shadows { casters(scene) } else { Vec::new() };
+            let hard_casters = casters.len();
+            if settings.shadows && settings.penumbrae {
+                casters.extend(penumbra_corners(scene, &positions, &tris, &surfaces));
+            }
             let attempts: Vec<&[Caster]> = if casters.is_empty() { vec![&[]] } else { vec![&casters, &[]] };
             let mut cut = None;
             let mut shadows_dropped = false;
@@ -352,10 +372,10 @@ impl Mesh {
             if shadows_dropped || stats.contact.shadows_skipped > 0 {
                 let skipped = if shadows_dropped { casters.len() } else { stats.contact.shadows_skipped };
                 warnings.push(format!(
-                    "the hard shadows of {skipped} of the scene's {} sun(s) and point light(s) are not meshed to \
-                     (their lines would take more elements or time than the budget allows): their edges are only \
-                     as sharp as the elements there",
-                    casters.len()
+                    "the shadows of {skipped} of the scene's {hard_casters} sun(s) and point light(s) and {} \
+                     area-light corner(s) are not meshed to (their lines would take more elements or time than the \
+                     budget allows): their edges are only as sharp as the elements there",
+                    casters.len() - hard_casters
                 ));
             }
             // Each bisection halves an area: k elements per patch means patch edges √k times longer.
@@ -585,8 +605,37 @@ fn casters(scene: &Scene) -> Vec<Caster> {
         .filter(|c| match c {
             Caster::Direction(d) => d.is_normalized(),
             Caster::Point(p) => p.is_finite(),
+            Caster::Corner(p, n) => p.is_finite() && n.is_normalized(),
         })
         .collect()
+}
+
+/// The corners of the scene's strong emitting triangles ([`PENUMBRA_EMITTER`], at most
+/// [`MAX_PENUMBRA_CORNERS`], strongest first), each with its triangle's normal.
+fn penumbra_corners(scene: &Scene, positions: &[DVec3], tris: &[Tri], surfaces: &[SurfaceInfo]) -> Vec<Caster> {
+    let power = |t: &Tri| {
+        let p = t.v.map(|i| positions[i as usize]);
+        let area = 0.5 * (p[1] - p[0]).cross(p[2] - p[0]).length();
+        scene.materials[surfaces[t.surface as usize].material].emission.0.sum() * area
+    };
+    let mut emitting: Vec<(f64, &Tri)> = tris.iter().map(|t| (power(t), t)).filter(|e| e.0 > 0.0).collect();
+    let total: f64 = emitting.iter().map(|e| e.0).sum();
+    emitting.sort_by(|a, b| b.0.total_cmp(&a.0));
+    let mut corners: Vec<Caster> = Vec::new();
+    let mut seen = std::collections::HashSet::new();
+    for (_, t) in emitting.into_iter().take_while(|e| e.0 >= PENUMBRA_EMITTER * total) {
+        let p = t.v.map(|i| positions[i as usize]);
+        let n = (p[1] - p[0]).cross(p[2] - p[0]).normalize_or_zero();
+        if n == DVec3::ZERO {
+            continue;
+        }
+        for (k, &v) in t.v.iter().enumerate() {
+            if corners.len() < MAX_PENUMBRA_CORNERS && seen.insert(v) {
+                corners.push(Caster::Corner(p[k], n));
+            }
+        }
+    }
+    corners
 }
 
 /// Shooting patches for a mesh that is not refined (more input triangles than the budget): nearby
@@ -937,6 +986,45 @@ pub(crate) mod tests {
     /// elements the light buries cover exactly the light's area, and their display values are
     /// zero (the strip the camera sees through the gap is dark, as it is in a path tracer). With
     /// meshing version 2's rules (no covers) elements straddle the outline instead.
+    #[test]
+    fn the_cornell_floor_is_cut_where_the_light_s_corners_throw_the_short_block_s_corners() {
+        let scene = cornell();
+        let positions = |n: &str| {
+            let s = surface_named(&scene, n).expect("the surface");
+            scene.surfaces[s].positions.iter().map(|p| p.as_dvec3()).collect::<Vec<_>>()
+        };
+        let light = positions("light");
+        let block = positions("short_block");
+        let top = block.iter().fold(f64::MIN, |m, p| m.max(p.y));
+        // Where each light corner throws each corner of the block's top onto the floor (y = 0),
+        // inside the room: where the shadows of two of the block's silhouette edges cross, a mesh
+        // vertex.
+        let mut thrown: Vec<DVec3> = Vec::new();
+        for l in &light {
+            for v in block.iter().filter(|v| v.y > top - 1e-6) {
+                let p = *l + (*v - *l) * (l.y / (l.y - v.y));
+                if p.x > 0.01 && p.x < 0.54 && p.z > 0.01 && p.z < 0.55 && !thrown.iter().any(|q| q.distance(p) < 1e-9)
+                {
+                    thrown.push(p);
+                }
+            }
+        }
+        assert!(thrown.len() >= 8, "{} points", thrown.len());
+        for penumbrae in [true, false] {
+            let mesh = Mesh::build(&scene, &MeshSettings { penumbrae, ..MeshSettings::new(16_000) });
+            let on_a_vertex = thrown.iter().filter(|p| mesh.positions.iter().any(|q| q.distance(**p) < 1e-6)).count();
+            if penumbrae {
+                // Measured 9 of 10: a top corner whose two edges both face the light corner casts
+                // no line, and where none cross there is no vertex.
+                assert!(on_a_vertex * 4 >= thrown.len() * 3, "{on_a_vertex} of {thrown:?}");
+            } else {
+                assert_eq!(on_a_vertex, 0);
+            }
+            // The light is continuous across a penumbra's bounds: no smoothing line is added.
+            assert_eq!(mesh.discontinuities.len(), mesh.stats.contact.cover_lines, "{:?}", mesh.stats.contact);
+        }
+    }
+
     #[test]
     fn the_cornell_ceiling_is_meshed_to_the_light() {
         let scene = cornell();

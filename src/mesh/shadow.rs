@@ -23,13 +23,20 @@ use super::refine::Tri;
 use glam::DVec3;
 use std::collections::HashMap;
 
-/// A source of direct light with no size, whose shadows are hard.
+/// A source of direct light with no size, whose shadows are hard, or a corner of an area light.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub enum Caster {
     /// A directional light: the unit direction its light travels.
     Direction(DVec3),
     /// A point (or spot) light's position, metres.
     Point(DVec3),
+    /// A corner of an emitting triangle (metres) and the triangle's unit normal. An area light's
+    /// penumbra is bounded by the shadows its corners throw (the EV events of Heckbert 1992 and
+    /// Lischinski et al. 1992, taken at the light's vertices): its direct light is continuous
+    /// across them but bends there (D¹/D² discontinuities), so they are cut along, for element
+    /// edges where the penumbra starts and ends, and recorded as no [`Discontinuity`]: smoothing
+    /// goes across. Only what lies in front of the emitter's plane casts and receives.
+    Corner(DVec3, DVec3),
 }
 
 /// A line on a plane along which direct light may jump: the shadow of one silhouette edge, unclipped
@@ -90,11 +97,17 @@ pub(super) fn shadow_cuts(
     let mut seen: HashMap<[i64; 6], ()> = HashMap::new();
     let quantum = (snap * 1e3).max(f64::MIN_POSITIVE);
     for &caster in casters {
+        // A corner casts as a point, in front of its emitter only, and leaves no line behind.
+        let (caster, emitter) = match caster {
+            Caster::Corner(at, n) => (Caster::Point(at), Some((at, n))),
+            c => (c, None),
+        };
+        let ahead = |x: DVec3| emitter.is_none_or(|(at, n)| n.dot(x - at) > snap);
         // Whether a face faces the source (edge-on counts as not).
         let faces_source = |t: usize, at: DVec3| {
             let toward = match caster {
                 Caster::Direction(d) => -d,
-                Caster::Point(l) => l - at,
+                Caster::Point(l) | Caster::Corner(l, _) => l - at,
             };
             planes[t].n.dot(toward) > 1e-12 * toward.length()
         };
@@ -104,7 +117,8 @@ pub(super) fn shadow_cuts(
                 let (p, q) = (positions[*a as usize], positions[*b as usize]);
                 let mid = 0.5 * (p + q);
                 let facing = faces.iter().filter(|&&t| faces_source(t as usize, mid)).count();
-                (faces.len() == 1 || (facing > 0 && facing < faces.len())).then_some((p, q))
+                let silhouette = faces.len() == 1 || (facing > 0 && facing < faces.len());
+                (silhouette && (ahead(p) || ahead(q))).then_some((p, q))
             })
             .collect();
         if silhouettes.len().saturating_mul(tris.len()) > MAX_TESTS {
@@ -116,7 +130,7 @@ pub(super) fn shadow_cuts(
             // Where the shadow can fall: the edge swept away from the source across the scene.
             let away = |x: DVec3| match caster {
                 Caster::Direction(d) => d * extent,
-                Caster::Point(l) => (x - l).normalize_or_zero() * extent,
+                Caster::Point(l) | Caster::Corner(l, _) => (x - l).normalize_or_zero() * extent,
             };
             let (lo, hi) = {
                 let c = [p, q, p + away(p), q + away(q)];
@@ -127,6 +141,9 @@ pub(super) fn shadow_cuts(
                     continue;
                 }
                 let tri = tris[r].v.map(|i| positions[i as usize]);
+                if !tri.iter().any(|&x| ahead(x)) {
+                    continue;
+                }
                 if !(two_sided(&tris[r]) || faces_source(r, (tri[0] + tri[1] + tri[2]) / 3.0)) {
                     continue;
                 }
@@ -134,7 +151,7 @@ pub(super) fn shadow_cuts(
                 let Some(seg) = clip_to_triangle(&tri, planes[r], line[0], line[1], snap) else { continue };
                 out.segments[r].push(seg);
                 let (a, b) = ordered(line[0], line[1]);
-                if seen.insert(line_key(a, b, quantum), ()).is_none() {
+                if emitter.is_none() && seen.insert(line_key(a, b, quantum), ()).is_none() {
                     if let Some([a, b]) = clip_to_box(a, b, bounds) {
                         out.lines.push(Discontinuity { a, b, normal: planes[r].n });
                     }
@@ -203,7 +220,7 @@ fn project(p: DVec3, q: DVec3, plane: Plane, caster: Caster, snap: f64) -> Optio
             // Light travels along d; it reaches the plane from the side where s has the sign of −nd.
             (-nd.signum(), f64::INFINITY)
         }
-        Caster::Point(l) => {
+        Caster::Point(l) | Caster::Corner(l, _) => {
             let sl = plane.n.dot(l) - plane.d;
             if sl.abs() <= snap {
                 return None;
@@ -252,7 +269,7 @@ fn project(p: DVec3, q: DVec3, plane: Plane, caster: Caster, snap: f64) -> Optio
         }
         let w = match caster {
             Caster::Direction(d) => d,
-            Caster::Point(l) => x - l,
+            Caster::Point(l) | Caster::Corner(l, _) => x - l,
         };
         x - w * (h / plane.n.dot(w))
     });

@@ -29,12 +29,16 @@ impl Shading {
     /// Element `e` holds one value `B_e` (W/m², per RGB channel), the mean over its area, which is
     /// the value at its centroid `c_e` for radiosity linear across it. Its gradient `∇B_e` in the
     /// element's plane is fitted by least squares to the elements that share one of its smoothing
-    /// groups (about a dozen), each weighted by 1/|c_n − c_e|²; the corner estimate
+    /// groups (about a dozen), each weighted by A_n/|c_n − c_e|²; the corner estimate
     /// `B_e + ∇B_e·(v − c_e)` is limited to the range of the values it was fitted to (Barth &
     /// Jespersen 1989: no new extremes, so a shadow edge does not ring) except on the surface's
     /// boundary, where extrapolating past every centroid is the point (there by at most the range's
-    /// width beyond either end); a vertex takes the
-    /// inverse-distance weighted mean of its elements' estimates, clamped at zero.
+    /// width beyond either end); a vertex takes the mean of its elements' estimates weighted by
+    /// A_e/|v − c_e|, clamped at zero. The areas are there for slivers (a cut a hair's breadth from
+    /// another): a sliver's centroid sits next to its vertices and its value is noisy (it catches
+    /// few hemicube pixels), and by distance alone it outweighed its neighbours a hundredfold and
+    /// drew a dark streak along the cut. Any positive weights keep the estimate exact for linear
+    /// radiosity.
     ///
     /// Radiosity linear over a surface comes out exact at every vertex — on its boundary too, and
     /// on graded meshes. A plain mean of the element values does not: at a boundary vertex it shows
@@ -71,7 +75,7 @@ impl Shading {
                 for &m in near.iter() {
                     let d = mesh.elements[m as usize].centroid - el.centroid;
                     let (x, y) = (d.dot(t1), d.dot(t2));
-                    let w = 1.0 / (x * x + y * y).max(1e-300);
+                    let w = mesh.elements[m as usize].area / (x * x + y * y).max(1e-300);
                     let db = values[m as usize].0 - values[e].0;
                     a11 += w * x * x;
                     a12 += w * x * y;
@@ -99,7 +103,7 @@ impl Shading {
                     } else {
                         est = est.zip(lo, f64::max).zip(hi, f64::min);
                     }
-                    (est, 1.0 / d.length().max(1e-300))
+                    (est, el.area / d.length().max(1e-300))
                 })
             })
             .collect();

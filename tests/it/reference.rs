@@ -73,6 +73,7 @@ fn cornell_row(settings: Settings) -> Row {
 fn readme_accuracy_table() {
     let rows = [
         ("defaults", Settings::default()),
+        ("`--meshing 4`", Settings { meshing: Some(4), ..Settings::default() }),
         ("`--form-factors hemicube`", Settings { form_factors: FormFactors::Hemicube, ..Settings::default() }),
         (
             "`--elements 3500 --hemicube 100`",
@@ -137,6 +138,15 @@ fn sun_and_sky_at_the_defaults_are_close_to_the_path_tracer() {
 
 /// Adaptive meshing reaches the uniform default mesh's error off the light with at least three
 /// times fewer elements (`hemirad render --adaptive --elements 5000`, which takes R = 256).
+/// Meshing version 4 (penumbra lines, asked for by name) at the defaults otherwise: measured
+/// 0.98 % off the light (seeds 1 and 2: 0.98 and 1.00 %), where version 3 measures 1.11 % and
+/// version 4 without the reconstruction's area weights 1.07 %.
+#[test]
+fn penumbra_meshing_is_within_one_per_cent_of_the_path_tracer() {
+    let (_, off_light, _) = cornell_error(Settings { meshing: Some(4), ..Settings::default() });
+    assert!(off_light < 0.0105, "pixels not seeing the light: {off_light}");
+}
+
 #[test]
 fn adaptive_meshing_matches_the_uniform_error_with_a_third_of_the_elements() {
     let (_, uniform, n_uniform) = cornell_error(Settings::default());
