@@ -959,9 +959,7 @@ mod tests {
             &Default::default(),
         )
         .unwrap();
-        // Without the penumbra cuts: their slivers (a few µm wide at this budget) converge slower
-        // in the kernel's quadrature (0.53 % with them), which this test is not about.
-        let mesh = Mesh::build(&scene, &MeshSettings { penumbrae: false, ..MeshSettings::new(250) });
+        let mesh = Mesh::build(&scene, &MeshSettings::new(250));
         let coarse = solve(&scene, &mesh);
         let fine = Settings { kernel_tolerance: KERNEL_TOLERANCE / 10.0, visibility_depth: VISIBILITY_DEPTH + 1 };
         let fine = solve_with(&scene, &mesh, &fine);

@@ -337,15 +337,6 @@ mod tests {
                 let q = mesh.faces[f].v.map(|v| mesh.positions[v as usize]).iter().sum::<DVec3>() / 3.0 - p[0];
                 let (d1, d2) = (q.dot(e1), q.dot(e2));
                 let (u, v) = ((c * d1 - b * d2) / det, (a * d2 - b * d1) / det);
-                // A sliver (the penumbra cuts leave some) narrower than f32 resolves at this
-                // triangle's scale has its centroid on its neighbour's side to rounding.
-                let corners = mesh.faces[f].v.map(|v| mesh.positions[v as usize]);
-                let longest = (0..3).map(|i| corners[i].distance(corners[(i + 1) % 3])).fold(0.0, f64::max);
-                let height = (corners[1] - corners[0]).cross(corners[2] - corners[0]).length() / longest;
-                if height < 1e-5 * e1.length().max(e2.length()) {
-                    seen[f] = true;
-                    continue;
-                }
                 assert_eq!(draw.locate(k, u as f32, v as f32), f as u32, "draw triangle {k}");
                 // The same point in homogeneous form, at any positive weight.
                 if draw.tree[k] != NO_TREE {

@@ -1014,8 +1014,8 @@ pub(crate) mod tests {
             let mesh = Mesh::build(&scene, &MeshSettings { penumbrae, ..MeshSettings::new(16_000) });
             let on_a_vertex = thrown.iter().filter(|p| mesh.positions.iter().any(|q| q.distance(**p) < 1e-6)).count();
             if penumbrae {
-                // Measured 9 of 10: a top corner whose two edges both face the light corner casts
-                // no line, and where none cross there is no vertex.
+                // Measured 9 of 10: a vertex is made only where two of the lines cross, and not
+                // every thrown corner has two silhouette edges through it.
                 assert!(on_a_vertex * 4 >= thrown.len() * 3, "{on_a_vertex} of {thrown:?}");
             } else {
                 assert_eq!(on_a_vertex, 0);
