@@ -219,8 +219,8 @@ mod tests {
     use crate::scene::{Material, Scene};
     use glam::Vec3;
 
-    /// A unit square wall in the plane x = 0, meshed into about `elements` elements.
-    fn wall(elements: usize) -> Mesh {
+    /// A one-sided quad with these corners (in order), meshed into about `elements` elements.
+    fn quad(corners: [Vec3; 4], elements: usize) -> Mesh {
         let mut s = Scene::new();
         let m = s.add_material(Material {
             source: None,
@@ -229,14 +229,16 @@ mod tests {
             double_sided: false,
             textures: Default::default(),
         });
-        let p = vec![
-            Vec3::new(0.0, 0.0, 0.0),
-            Vec3::new(0.0, 1.0, 0.0),
-            Vec3::new(0.0, 1.0, 1.0),
-            Vec3::new(0.0, 0.0, 1.0),
-        ];
-        s.add_surface("wall", m, p, vec![[0, 1, 2], [0, 2, 3]]).unwrap();
+        s.add_surface("wall", m, corners.to_vec(), vec![[0, 1, 2], [0, 2, 3]]).unwrap();
         Mesh::build(&s, &MeshSettings::new(elements))
+    }
+
+    /// A unit square wall in the plane x = 0, meshed into about `elements` elements.
+    fn wall(elements: usize) -> Mesh {
+        quad(
+            [Vec3::new(0.0, 0.0, 0.0), Vec3::new(0.0, 1.0, 0.0), Vec3::new(0.0, 1.0, 1.0), Vec3::new(0.0, 0.0, 1.0)],
+            elements,
+        )
     }
 
     #[test]
@@ -255,23 +257,10 @@ mod tests {
     /// it some 10⁴ m away, where f32 rounds to millimetres and rays start behind their own face.
     #[test]
     fn an_unused_far_position_does_not_move_rays_onto_their_own_faces() {
-        let mut s = Scene::new();
-        let m = s.add_material(Material {
-            source: None,
-            reflectance: Rgb::splat(0.5),
-            emission: Radiance::default(),
-            double_sided: false,
-            textures: Default::default(),
-        });
         // The plane x = 0.1 y + 0.03 z: no coordinate is shared by all its points.
-        let p = vec![
-            Vec3::new(0.0, 0.0, 0.0),
-            Vec3::new(0.1, 1.0, 0.0),
-            Vec3::new(0.13, 1.0, 1.0),
-            Vec3::new(0.03, 0.0, 1.0),
-        ];
-        s.add_surface("wall", m, p, vec![[0, 2, 1], [0, 3, 2]]).unwrap();
-        let mut mesh = Mesh::build(&s, &MeshSettings::new(50));
+        let tilted =
+            [Vec3::new(0.0, 0.0, 0.0), Vec3::new(0.1, 1.0, 0.0), Vec3::new(0.13, 1.0, 1.0), Vec3::new(0.03, 0.0, 1.0)];
+        let mut mesh = quad(tilted, 50);
         mesh.positions.push(DVec3::new(1e6, 0.0, -1e6));
         let v = Visibility::new(&mesh);
         let stuck: Vec<_> = mesh
