@@ -487,18 +487,10 @@ impl<'m> Solver<'m> {
         }
         // Per shape and channel, W/m² per W landed; a part whose shape has no landings yet is
         // spread evenly instead.
-        let mut even = amb * (1.0 - beta);
-        let mut per_landed = [Rgb::ZERO; 2];
-        for s in 0..2 {
-            for c in 0..3 {
-                let (part, total) = (parts[s].to_array()[c], totals[s].to_array()[c]);
-                if total > 0.0 {
-                    per_landed[s] = set(per_landed[s], c, beta * part / total);
-                } else {
-                    even = set(even, c, even.to_array()[c] + beta * part / self.total_area);
-                }
-            }
-        }
+        let per_landed = [0, 1].map(|s| parts[s].zip(totals[s], |p, t| if t > 0.0 { beta * p / t } else { 0.0 }));
+        let unlanded =
+            |s: usize| parts[s].zip(totals[s], |p, t| if t > 0.0 { 0.0 } else { beta * p / self.total_area });
+        let even = amb * (1.0 - beta) + unlanded(0) + unlanded(1);
         // Overshooting can leave a value briefly below its final one; never show light below zero.
         self.radiosity
             .iter()
@@ -926,13 +918,6 @@ enum Landed {
     Direct = 0,
     /// A shot of a patch that emits nothing: reflected light.
     Reflected = 1,
-}
-
-/// `v` with channel `c` replaced by `x`.
-fn set(v: Rgb, c: usize, x: f64) -> Rgb {
-    let mut a = v.to_array();
-    a[c] = x;
-    Rgb::from_array(a)
 }
 
 /// The last shot a solver made: the power it handed out (W), where that went, and its row.

@@ -372,9 +372,10 @@ impl Mesh {
             if shadows_dropped || stats.contact.shadows_skipped > 0 {
                 let skipped = if shadows_dropped { casters.len() } else { stats.contact.shadows_skipped };
                 warnings.push(format!(
-                    "the shadows of {skipped} of the scene's {hard_casters} sun(s) and point light(s) and {} \
-                     area-light corner(s) are not meshed to (their lines would take more elements or time than the \
-                     budget allows): their edges are only as sharp as the elements there",
+                    "the shadows of {skipped} of the scene's {} shadow caster(s) ({hard_casters} sun(s) and point \
+                     light(s), {} area-light corner(s)) are not meshed to (their lines would take more elements or \
+                     time than the budget allows): their edges are only as sharp as the elements there",
+                    casters.len(),
                     casters.len() - hard_casters
                 ));
             }
