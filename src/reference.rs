@@ -720,9 +720,12 @@ pub fn solve_with(scene: &Scene, mesh: &Mesh, settings: &Settings) -> Reference 
             Tri { v, n: c.normalize_or_zero(), area: 0.5 * c.length() }
         })
         .collect();
+    // The size of what the elements cover, not of every position: meshing can leave positions no
+    // face uses (far from the scene), and a lift scaled to those swallowed a light 1 mm below the
+    // ceiling (the ceiling behind it came out lit).
     let extent = {
         let mut b = crate::scene::Bounds::empty();
-        mesh.positions.iter().for_each(|&p| b.grow(p));
+        tris.iter().flat_map(|t| t.v).for_each(|p| b.grow(p));
         b.diagonal()
     };
     let occ = Occlusion::new(scene, &tris, extent.max(1e-9), settings.visibility_depth);
@@ -1006,6 +1009,25 @@ mod tests {
                 assert!(b.r > 0.0, "{:?}", e.centroid);
             }
         }
+    }
+
+    /// The lift of ray ends scales with what the elements cover, not with every mesh position:
+    /// one no face uses, 1 000 km off, once made the lift swallow the gap between the Cornell
+    /// light and the ceiling (the ceiling behind the light came out lit).
+    #[test]
+    fn a_position_no_face_uses_changes_nothing() {
+        let mut s = Scene::new();
+        let light = s.add_material(material(0.0, 1.0));
+        let grey = s.add_material(material(0.5, 0.0));
+        quad(&mut s, light, Vec3::new(0.45, 0.45, 0.0), Vec3::X * 0.1, Vec3::Y * 0.1);
+        quad(&mut s, grey, Vec3::new(-1.0, -1.0, 1.0), Vec3::Y * 3.0, Vec3::X * 3.0);
+        // A blocker 1 cm in front of the receiver.
+        quad(&mut s, grey, Vec3::new(0.5, -1.0, 0.99), Vec3::Y * 3.0, Vec3::X * 2.0);
+        let mut mesh = Mesh::build(&s, &MeshSettings::new(400));
+        let before = solve(&s, &mesh).radiosity;
+        mesh.positions.push(glam::DVec3::splat(1e6));
+        let after = solve(&s, &mesh).radiosity;
+        assert_eq!(before, after);
     }
 
     /// A point light over the centre of a square: its mean irradiance is `I Ω / A` with the
