@@ -58,10 +58,10 @@ impl AdaptiveSettings {
         MeshSettings {
             max_elements: ((uniform.max_elements as f64 * self.initial_fraction) as usize).max(1),
             elements_per_patch: ((uniform.elements_per_patch as f64 * self.initial_fraction).round() as usize).max(1),
-            contacts: uniform.contacts,
-            shadows: uniform.shadows,
-            covers: uniform.covers,
-            penumbrae: uniform.penumbrae,
+            // From version 5 refinement finds the penumbrae itself: their lines on the coarse
+            // start took budget from it (Cornell box, 5 000 elements: 1.05 → 1.37 % off the light).
+            penumbrae: uniform.penumbrae && !uniform.robust_cuts,
+            ..*uniform
         }
     }
 }

@@ -109,21 +109,22 @@ pub struct Settings {
     pub ground: Option<f64>,
     /// Meshing rules, by version: 1 cuts the input where surfaces meet; 2 also along the hard
     /// shadows of suns and point lights; 3 also along the outlines of covers (a light panel just
-    /// below the ceiling); 4 also along the penumbrae of strong area lights (not yet the default)
-    /// [default: 3]. The settings in force name the
+    /// below the ceiling); 4 also along the penumbrae of strong area lights; 5 as 4, with cuts
+    /// that survive degenerate input and adaptive meshes without penumbra lines (4 and 5 are not
+    /// yet the default) [default: 3]. The settings in force name the
     /// version, so a kept job is rebuilt to the mesh it was solved on by any later server.
     #[arg(long)]
     pub meshing: Option<u32>,
 }
 
 /// The latest meshing rules ([`Settings::meshing`]).
-pub const MESHING: u32 = 4;
+pub const MESHING: u32 = 5;
 
-/// The meshing rules a job gets when it names none. Version 4's penumbra lines take the Cornell box
-/// from 1.11 to 0.98 % off the light but leave slivers that the hemicube samples badly: against
-/// the reference solver a 2 000-element box's element error goes from 0.27 to 2.4 %, adaptive
-/// meshing falls behind the uniform mesh, and a badly triangulated room drifts 3.1 % from its
-/// twin (README, "Accuracy"); until those are answered it is asked for by name.
+/// The meshing rules a job gets when it names none. Version 5's penumbra lines take the Cornell
+/// box from 1.11 to 0.98 % off the light (and pass the reference-solver and sliver-twin checks
+/// that version 4 failed), but adaptive meshing at a quarter of the elements then falls 5 % behind
+/// the uniform mesh, where with version 3 it matches it, and the solve takes about 15 % longer
+/// (README, "Accuracy"); until that is answered it is asked for by name.
 pub const DEFAULT_MESHING: u32 = 3;
 
 /// The meshing rules of a kept job whose settings name none: it was meshed before versions were
@@ -343,6 +344,7 @@ impl Settings {
             shadows: self.meshing.unwrap_or(DEFAULT_MESHING) >= 2,
             covers: self.meshing.unwrap_or(DEFAULT_MESHING) >= 3,
             penumbrae: self.meshing.unwrap_or(DEFAULT_MESHING) >= 4,
+            robust_cuts: self.meshing.unwrap_or(DEFAULT_MESHING) >= 5,
             ..crate::mesh::MeshSettings::new(self.element_budget())
         }
     }

@@ -71,6 +71,30 @@ pub struct ContactStats {
     pub cover_lines: usize,
     /// Whether covers were too costly to find (parallel surfaces of too many triangles).
     pub covers_skipped: bool,
+    /// Regions re-triangulated without their shadow lines, which could not be triangulated there
+    /// ([`CutRules::robust`]).
+    pub shadows_unmeshed: usize,
+}
+
+/// Which cuts [`conform`] makes beyond the contacts and shadow lines, and how (by meshing version:
+/// [`crate::settings::Settings::meshing`]).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct CutRules {
+    /// Cut along the outlines of covers too ([`super::cover`]).
+    pub covers: bool,
+    /// A segment just outside a triangle's edge is dropped rather than kept whole (a shadow line
+    /// projected far past the triangle used to leave mesh positions kilometres off the scene);
+    /// and a region whose shadow lines cannot be triangulated (degenerate input) is
+    /// re-triangulated without them, where before the whole scene lost its shadow lines.
+    pub robust: bool,
+}
+
+/// How segments are clipped to triangles: points within `snap` (m) of a line count as on it, and
+/// [`CutRules::robust`]'s rule.
+#[derive(Clone, Copy, Debug)]
+pub(super) struct Clip {
+    pub snap: f64,
+    pub strict: bool,
 }
 
 /// A triangle's plane: `n · x = d`, `n` unit.
@@ -153,10 +177,11 @@ pub fn conform(
     extent: f64,
     limit: usize,
     casters: &[Caster],
-    covers: bool,
+    rules: CutRules,
     two_sided: &dyn Fn(&Tri) -> bool,
 ) -> Option<(Vec<Tri>, ContactStats, Vec<Discontinuity>)> {
-    let snap = SNAP * extent.max(f64::MIN_POSITIVE);
+    let clip = Clip { snap: SNAP * extent.max(f64::MIN_POSITIVE), strict: rules.robust };
+    let snap = clip.snap;
     let planes: Vec<Plane> = tris
         .iter()
         .map(|t| {
@@ -165,11 +190,16 @@ pub fn conform(
             Plane { n, d: n.dot(p[0]) }
         })
         .collect();
-    let shadows = shadow_cuts(positions, tris, &planes, casters, two_sided, extent, snap);
+    let shadows = shadow_cuts(positions, tris, &planes, casters, two_sided, extent, clip);
     let mut cuts = shadows.segments;
+    // Each triangle's shadow segments come first in its cuts.
+    let shadow_count: Vec<usize> = cuts.iter().map(Vec::len).collect();
     let mut lines = shadows.lines;
-    let covered =
-        if covers { cover_cuts(positions, tris, &planes, two_sided, extent, snap) } else { ShadowCuts::default() };
+    let covered = if rules.covers {
+        cover_cuts(positions, tris, &planes, two_sided, extent, clip)
+    } else {
+        ShadowCuts::default()
+    };
     for (cut, more) in cuts.iter_mut().zip(covered.segments) {
         cut.extend(more);
     }
@@ -182,10 +212,10 @@ pub fn conform(
         }
         let pa = ta.v.map(|i| positions[i as usize]);
         let pb = tb.v.map(|i| positions[i as usize]);
-        if let Some(s) = cut_of(&pa, planes[a], &pb, snap) {
+        if let Some(s) = cut_of(&pa, planes[a], &pb, clip) {
             cuts[a].push(s);
         }
-        if let Some(s) = cut_of(&pb, planes[b], &pa, snap) {
+        if let Some(s) = cut_of(&pb, planes[b], &pa, clip) {
             cuts[b].push(s);
         }
     }
@@ -250,10 +280,30 @@ pub fn conform(
         } else {
             stats.stitched += 1;
         }
-        let before = out.len();
+        let before = (out.len(), positions.len());
         let segs: Vec<[End; 2]> = group.iter().flat_map(|&i| segments[i].iter().copied()).collect();
-        retriangulate(tris, &group, planes[k].n, &boundary, &segs, snap, positions, &mut out)?;
-        stats.pieces += out.len() - before;
+        let attempt = |segs: &[[End; 2]], positions: &mut Vec<DVec3>, out: &mut Vec<Tri>| {
+            // The triangulation crate asserts its own invariants; one failing on a region's
+            // degenerate input fails that region only.
+            std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+                retriangulate(tris, &group, planes[k].n, &boundary, segs, snap, positions, out)
+            }))
+            .ok()
+            .flatten()
+        };
+        if rules.robust && attempt(&segs, positions, &mut out).is_none() {
+            // Without its shadow lines (their ends on the region's edges stay, so its neighbours
+            // still conform): the rest of the scene keeps its own.
+            out.truncate(before.0);
+            positions.truncate(before.1);
+            let other: Vec<[End; 2]> =
+                group.iter().flat_map(|&i| segments[i][shadow_count[i]..].iter().copied()).collect();
+            stats.shadows_unmeshed += 1;
+            attempt(&other, positions, &mut out)?;
+        } else if !rules.robust {
+            retriangulate(tris, &group, planes[k].n, &boundary, &segs, snap, positions, &mut out)?;
+        }
+        stats.pieces += out.len() - before.0;
         if out.len() > limit {
             return None;
         }
@@ -655,7 +705,8 @@ fn candidate_pairs(positions: &[DVec3], tris: &[Tri], snap: f64) -> Vec<(usize, 
 
 /// The segment where triangle `other` meets the plane of triangle `tri` (`plane`), clipped to
 /// `tri`; `None` unless it has length and runs through `tri`'s inside (not along its boundary).
-fn cut_of(tri: &[DVec3; 3], plane: Plane, other: &[DVec3; 3], snap: f64) -> Option<[DVec3; 2]> {
+fn cut_of(tri: &[DVec3; 3], plane: Plane, other: &[DVec3; 3], clip: Clip) -> Option<[DVec3; 2]> {
+    let snap = clip.snap;
     let s = other.map(|p| {
         let d = plane.n.dot(p) - plane.d;
         if d.abs() <= snap {
@@ -681,7 +732,7 @@ fn cut_of(tri: &[DVec3; 3], plane: Plane, other: &[DVec3; 3], snap: f64) -> Opti
         [a, b] => (a, b),
         _ => return None,
     };
-    clip_to_triangle(tri, plane, a, b, snap)
+    clip_to_triangle(tri, plane, a, b, clip)
 }
 
 /// Segment `ab`, moved onto `tri`'s plane, clipped to `tri`; `None` unless it has length and runs
@@ -691,8 +742,13 @@ pub(super) fn clip_to_triangle(
     plane: Plane,
     mut a: DVec3,
     mut b: DVec3,
-    snap: f64,
+    clip: Clip,
 ) -> Option<[DVec3; 2]> {
+    let snap = clip.snap;
+    // Both ends outside one edge: the segment misses the triangle. Without `strict`, ends
+    // outside by less than `snap` counted as neither out nor in, and such a segment was kept
+    // whole however far it ran.
+    let outside = if clip.strict { 0.0 } else { -snap };
     // Onto the plane exactly, then clipped to the triangle's three inner half-planes.
     a -= plane.n * (plane.n.dot(a) - plane.d);
     b -= plane.n * (plane.n.dot(b) - plane.d);
@@ -706,7 +762,7 @@ pub(super) fn clip_to_triangle(
             along[i] = true;
             continue;
         }
-        if da < -snap && db < -snap {
+        if da < outside && db < outside {
             return None;
         }
         if (da < 0.0) != (db < 0.0) {
@@ -796,7 +852,8 @@ mod tests {
     fn a_box_on_a_floor_cuts_the_floor_along_its_footprint() {
         let (mut p, t) = floor_and_box([0.3, 0.2], [0.6, 0.7], 0.4);
         let before: f64 = t.iter().map(|t| area(&p, t)).sum();
-        let (out, stats, _) = conform(&mut p, &t, 2.0, usize::MAX, &[], false, &|_| false).expect("within the limit");
+        let (out, stats, _) =
+            conform(&mut p, &t, 2.0, usize::MAX, &[], CutRules::default(), &|_| false).expect("within the limit");
         // Both floor triangles are cut (the footprint crosses their shared diagonal); the box's sides
         // only touch the floor along their own edges and stay whole.
         assert_eq!(stats.cut, 2, "{stats:?}");
@@ -831,7 +888,8 @@ mod tests {
         // A vertical plate at x = 0.45 reaching from below the floor to above it, inside it in z.
         quad(&mut p, [d(0.45, -0.3, 0.2), d(0.45, -0.3, 0.8), d(0.45, 0.5, 0.8), d(0.45, 0.5, 0.2)], 1, &mut t);
         let before: Vec<f64> = [0, 1].map(|s| t.iter().filter(|t| t.surface == s).map(|t| area(&p, t)).sum()).to_vec();
-        let (out, stats, _) = conform(&mut p, &t, 2.0, usize::MAX, &[], false, &|_| false).expect("within the limit");
+        let (out, stats, _) =
+            conform(&mut p, &t, 2.0, usize::MAX, &[], CutRules::default(), &|_| false).expect("within the limit");
         assert_eq!(stats.cut, 4, "{stats:?}");
         for s in [0, 1] {
             let after: f64 = out.iter().filter(|t| t.surface == s).map(|t| area(&p, t)).sum();
@@ -866,7 +924,8 @@ mod tests {
         let d = |x: f64, y: f64, z: f64| DVec3::new(x, y, z);
         quad(&mut p, [d(0.45, -0.3, 0.05), d(0.45, -0.3, 0.35), d(0.45, 0.1, 0.35), d(0.45, 0.1, 0.05)], 2, &mut t);
         let before: f64 = t.iter().filter(|t| t.surface == 0).map(|t| area(&p, t)).sum();
-        let (out, stats, _) = conform(&mut p, &t, 2.0, usize::MAX, &[], false, &|_| false).expect("within the limit");
+        let (out, stats, _) =
+            conform(&mut p, &t, 2.0, usize::MAX, &[], CutRules::default(), &|_| false).expect("within the limit");
         assert!(stats.cut >= 4, "{stats:?}");
         let after: f64 = out.iter().filter(|t| t.surface == 0).map(|t| area(&p, t)).sum();
         assert!((after - before).abs() < 1e-12);
@@ -887,7 +946,8 @@ mod tests {
             t.push(tri([q[0], q[1], q[2]], 0, &p));
             t.push(tri([q[0], q[2], q[3]], 0, &p));
         }
-        let (out, stats, _) = conform(&mut p, &t, 2.0, usize::MAX, &[], false, &|_| false).expect("within the limit");
+        let (out, stats, _) =
+            conform(&mut p, &t, 2.0, usize::MAX, &[], CutRules::default(), &|_| false).expect("within the limit");
         assert_eq!(stats, ContactStats::default());
         assert_eq!(out.len(), t.len());
         assert_eq!(p.len(), 8);
@@ -896,6 +956,24 @@ mod tests {
     #[test]
     fn the_limit_is_honoured() {
         let (mut p, t) = floor_and_box([0.3, 0.2], [0.6, 0.7], 0.4);
-        assert!(conform(&mut p, &t, 2.0, t.len(), &[], false, &|_| false).is_none());
+        assert!(conform(&mut p, &t, 2.0, t.len(), &[], CutRules::default(), &|_| false).is_none());
+    }
+
+    #[test]
+    fn a_segment_just_outside_an_edge_misses_the_triangle() {
+        // One end a hair outside the edge y = 0 (within the snap), the other far outside it: the
+        // segment misses the triangle. The old rule kept it whole, ends 1 km away included.
+        let tri = [DVec3::ZERO, DVec3::X, DVec3::Y];
+        let plane = Plane { n: DVec3::Z, d: 0.0 };
+        let snap = 1e-6;
+        let (a, b) = (DVec3::new(0.5, -0.5 * snap, 0.0), DVec3::new(1000.0, -1000.0, 0.0));
+        assert_eq!(clip_to_triangle(&tri, plane, a, b, Clip { snap, strict: true }), None);
+        assert_eq!(clip_to_triangle(&tri, plane, a, b, Clip { snap, strict: false }), Some([a, b]));
+        // A segment through the inside is clipped the same by both rules.
+        let (a, b) = (DVec3::new(-1.0, 0.25, 0.0), DVec3::new(2.0, 0.25, 0.0));
+        for strict in [true, false] {
+            let [p, q] = clip_to_triangle(&tri, plane, a, b, Clip { snap, strict }).expect("crosses");
+            assert!(p.distance(DVec3::new(0.0, 0.25, 0.0)) < 1e-12 && q.distance(DVec3::new(0.75, 0.25, 0.0)) < 1e-12);
+        }
     }
 }

@@ -19,7 +19,7 @@
 //! Its outline edges are the edges where its planar piece ends: the rim of an open surface, or an
 //! edge whose other face is not in its plane. Coplanar triangles are the contact cuts' business.
 
-use super::contact::{clip_to_triangle, Plane};
+use super::contact::{clip_to_triangle, Clip, Plane};
 use super::refine::Tri;
 use super::shadow::{edge_faces, line_key, Discontinuity, ShadowCuts};
 use glam::DVec3;
@@ -38,7 +38,7 @@ pub const PARALLEL: f64 = 1e-9;
 
 /// Cuts of `tris` along the outlines of their covers (see the module docs). `planes` are the
 /// triangles' planes; `two_sided` says which triangles radiate from both sides (either side can be
-/// covered); `extent` is the scene's bounding-box diagonal; `snap` the distance below which points
+/// covered); `extent` is the scene's bounding-box diagonal; `clip.snap` the distance below which points
 /// coincide. `skipped` counts 1 if the pairs exceeded [`MAX_TESTS`]; `silhouettes` counts the
 /// outline edges that cut something.
 pub(super) fn cover_cuts(
@@ -47,8 +47,9 @@ pub(super) fn cover_cuts(
     planes: &[Plane],
     two_sided: &dyn Fn(&Tri) -> bool,
     extent: f64,
-    snap: f64,
+    clip: Clip,
 ) -> ShadowCuts {
+    let snap = clip.snap;
     let mut out = ShadowCuts { segments: vec![Vec::new(); tris.len()], ..ShadowCuts::default() };
     let gap = COVER_GAP * extent;
     // Triangles by direction: the normal up to sign, quantised, so only parallel ones are paired.
@@ -144,7 +145,7 @@ pub(super) fn cover_cuts(
                 continue;
             }
             let (p, q) = (positions[a as usize], positions[b as usize]);
-            let Some(seg) = clip_to_triangle(&rt, planes[r], p, q, snap) else { continue };
+            let Some(seg) = clip_to_triangle(&rt, planes[r], p, q, clip) else { continue };
             out.segments[r].push(seg);
             out.silhouettes += 1;
             // The whole outline edge on the receiver's plane is the display line (it may run on
@@ -162,6 +163,8 @@ pub(super) fn cover_cuts(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    const CLIP: Clip = Clip { snap: 1e-7, strict: true };
 
     fn plane_of(p: [DVec3; 3]) -> Plane {
         let n = (p[1] - p[0]).cross(p[2] - p[0]).normalize();
@@ -190,7 +193,7 @@ mod tests {
         let tris = vec![tri([0, 1, 2]), tri([0, 2, 3]), tri([4, 5, 6]), tri([4, 6, 7])];
         let planes: Vec<Plane> = tris.iter().map(|t| plane_of(t.v.map(|i| positions[i as usize]))).collect();
         assert!(planes.iter().all(|p| p.n.y < -0.99));
-        let cuts = cover_cuts(&positions, &tris, &planes, &|_| false, 3f64.sqrt(), 1e-7);
+        let cuts = cover_cuts(&positions, &tris, &planes, &|_| false, 3f64.sqrt(), CLIP);
         assert_eq!(cuts.lines.len(), 4, "{:?}", cuts.lines);
         assert!(cuts.lines.iter().all(|l| (l.a.y - 1.0).abs() < 1e-12 && (l.b.y - 1.0).abs() < 1e-12));
         assert!(cuts.segments[0].len() + cuts.segments[1].len() >= 4);
@@ -200,20 +203,20 @@ mod tests {
         let flipped: Vec<Tri> =
             tris.iter().enumerate().map(|(i, t)| if i >= 2 { tri([t.v[0], t.v[2], t.v[1]]) } else { *t }).collect();
         let planes: Vec<Plane> = flipped.iter().map(|t| plane_of(t.v.map(|i| positions[i as usize]))).collect();
-        let cuts = cover_cuts(&positions, &flipped, &planes, &|_| false, 3f64.sqrt(), 1e-7);
+        let cuts = cover_cuts(&positions, &flipped, &planes, &|_| false, 3f64.sqrt(), CLIP);
         assert!(cuts.lines.is_empty(), "{:?}", cuts.lines);
         // Further away than the gap, it is no cover either.
         let far: Vec<DVec3> =
             positions.iter().map(|p| if p.y < 1.0 { DVec3::new(p.x, 0.9, p.z) } else { *p }).collect();
         let planes: Vec<Plane> = tris.iter().map(|t| plane_of(t.v.map(|i| far[i as usize]))).collect();
-        assert!(cover_cuts(&far, &tris, &planes, &|_| false, 3f64.sqrt(), 1e-7).lines.is_empty());
+        assert!(cover_cuts(&far, &tris, &planes, &|_| false, 3f64.sqrt(), CLIP).lines.is_empty());
         // The gap is a fraction of the extent: at 8 mm the panel covers a ceiling of a 2 m scene
         // (gap 1 cm), at 12 mm it does not.
         for (drop, covers) in [(8e-3, true), (12e-3, false)] {
             let moved: Vec<DVec3> =
                 positions.iter().map(|p| if p.y < 1.0 { DVec3::new(p.x, 1.0 - drop, p.z) } else { *p }).collect();
             let planes: Vec<Plane> = tris.iter().map(|t| plane_of(t.v.map(|i| moved[i as usize]))).collect();
-            assert_eq!(!cover_cuts(&moved, &tris, &planes, &|_| false, 2.0, 1e-7).lines.is_empty(), covers, "{drop}");
+            assert_eq!(!cover_cuts(&moved, &tris, &planes, &|_| false, 2.0, CLIP).lines.is_empty(), covers, "{drop}");
         }
     }
 
@@ -238,9 +241,9 @@ mod tests {
         let planes: Vec<Plane> = tris.iter().map(|t| plane_of(t.v.map(|i| positions[i as usize]))).collect();
         assert!(planes[..2].iter().all(|p| p.n.y > 0.99) && planes[2..].iter().all(|p| p.n.y < -0.99));
         let sheet_two_sided = |t: &Tri| t.surface == 0;
-        let cuts = cover_cuts(&positions, &tris, &planes, &sheet_two_sided, 3f64.sqrt(), 1e-7);
+        let cuts = cover_cuts(&positions, &tris, &planes, &sheet_two_sided, 3f64.sqrt(), CLIP);
         assert_eq!(cuts.lines.len(), 4, "{:?}", cuts.lines);
         assert!(cuts.segments[0].len() + cuts.segments[1].len() >= 4);
-        assert!(cover_cuts(&positions, &tris, &planes, &|_| false, 3f64.sqrt(), 1e-7).lines.is_empty());
+        assert!(cover_cuts(&positions, &tris, &planes, &|_| false, 3f64.sqrt(), CLIP).lines.is_empty());
     }
 }

@@ -205,9 +205,11 @@ pub struct MeshSettings {
     pub covers: bool,
     /// Cut the input along the shadows that the corners of strong emitting triangles throw too
     /// (the bounds of their penumbrae, [`shadow::Caster::Corner`]; smoothing goes across them).
-    /// Needs `contacts` and `shadows`. Off unless asked for (meshing version 4 is not the
-    /// default: [`crate::settings::DEFAULT_MESHING`]).
+    /// Needs `contacts` and `shadows` (meshing version 4 and later).
     pub penumbrae: bool,
+    /// Clip cut segments strictly and give up on a region's shadow lines, not the scene's, where
+    /// they cannot be triangulated ([`contact::CutRules::robust`]; meshing version 5 and later).
+    pub robust_cuts: bool,
 }
 
 /// An emitting input triangle casts penumbra lines from its corners if it emits at least this
@@ -244,6 +246,7 @@ impl MeshSettings {
             shadows: true,
             covers: true,
             penumbrae: false,
+            robust_cuts: false,
         }
     }
 }
@@ -336,6 +339,7 @@ impl Mesh {
             if settings.shadows && settings.penumbrae {
                 casters.extend(penumbra_corners(scene, &positions, &tris, &surfaces));
             }
+            let rules = contact::CutRules { covers: settings.covers, robust: settings.robust_cuts };
             let attempts: Vec<&[Caster]> = if casters.is_empty() { vec![&[]] } else { vec![&casters, &[]] };
             let mut cut = None;
             let mut shadows_dropped = false;
@@ -344,7 +348,7 @@ impl Mesh {
                 // The triangulation crate asserts its own invariants; should one fail on some
                 // degenerate input, that input is meshed uncut rather than failing.
                 let done = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-                    contact::conform(&mut p, &tris, extent, settings.max_elements, casters, settings.covers, &|t| {
+                    contact::conform(&mut p, &tris, extent, settings.max_elements, casters, rules, &|t| {
                         side_count(t) == 2
                     })
                 }))

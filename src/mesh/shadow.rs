@@ -18,7 +18,7 @@
 //! front of that plane, clipped to the triangle. Lines are not tested for occlusion: a line that
 //! falls where another blocker already shadows both sides costs a few elements, nothing else.
 
-use super::contact::{clip_to_triangle, Plane};
+use super::contact::{clip_to_triangle, Clip, Plane};
 use super::refine::Tri;
 use glam::DVec3;
 use std::collections::HashMap;
@@ -68,7 +68,7 @@ pub const MAX_TESTS: usize = 50_000_000;
 
 /// Shadow lines of `casters` on `tris` (see the module docs), on the sides that can receive the
 /// light (a one-sided triangle's front; both sides of a `two_sided` one). `planes` are the triangles' planes;
-/// `extent` the scene's bounding-box diagonal; `snap` the distance below which points coincide.
+/// `extent` the scene's bounding-box diagonal; `clip` how segments are clipped (`snap`: the distance below which points coincide).
 pub(super) fn shadow_cuts(
     positions: &[DVec3],
     tris: &[Tri],
@@ -76,8 +76,9 @@ pub(super) fn shadow_cuts(
     casters: &[Caster],
     two_sided: &dyn Fn(&Tri) -> bool,
     extent: f64,
-    snap: f64,
+    clip: Clip,
 ) -> ShadowCuts {
+    let snap = clip.snap;
     let mut out = ShadowCuts { segments: vec![Vec::new(); tris.len()], ..ShadowCuts::default() };
     if casters.is_empty() || tris.is_empty() {
         return out;
@@ -148,7 +149,7 @@ pub(super) fn shadow_cuts(
                     continue;
                 }
                 let Some(line) = project(p, q, planes[r], caster, snap) else { continue };
-                let Some(seg) = clip_to_triangle(&tri, planes[r], line[0], line[1], snap) else { continue };
+                let Some(seg) = clip_to_triangle(&tri, planes[r], line[0], line[1], clip) else { continue };
                 out.segments[r].push(seg);
                 let (a, b) = ordered(line[0], line[1]);
                 if emitter.is_none() && seen.insert(line_key(a, b, quantum), ()).is_none() {

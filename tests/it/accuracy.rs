@@ -180,12 +180,13 @@ fn room_gltf(slivers: bool) -> String {
     gltf_json(&objects, Some([0.5, 0.5, 0.98]))
 }
 
-/// Renders `gltf` at the default settings (but `seed`), 128 × 128.
-fn render_room(gltf: &str, seed: u64) -> (hemirad::render::LinearImage, Solved) {
+/// Renders `gltf` at the default settings (but `seed` and the meshing version), 128 × 128.
+fn render_room(gltf: &str, seed: u64, meshing: u32) -> (hemirad::render::LinearImage, Solved) {
     let scene =
         hemirad::scene::load_slice(gltf.as_bytes(), &hemirad::scene::NoExternal, "room.gltf", &Default::default())
             .expect("the room loads");
-    let settings = Settings { width: Some(128), height: Some(128), seed, ..Settings::default() };
+    let settings =
+        Settings { width: Some(128), height: Some(128), seed, meshing: Some(meshing), ..Settings::default() };
     let cancel = CancelToken::new();
     let prepared = pipeline::prepare(scene, &settings, &Caps::default(), 0.0, &cancel).expect("prepares");
     let solved = pipeline::solve(&prepared, &cancel, &mut hemirad::solver::Quiet);
@@ -193,28 +194,37 @@ fn render_room(gltf: &str, seed: u64) -> (hemirad::render::LinearImage, Solved) 
 }
 
 /// A 1000:1 sliver and zero-area triangles in a surface that touches nothing render as the plain
-/// quad does: they used to put the room 2.76 % (relative L2, all pixels) away from its twin.
+/// quad does: they used to put the room 2.76 % (relative L2, all pixels) away from its twin. With
+/// the penumbra lines of meshing version 5 too: under version 4 the slivered table's lines could
+/// not be triangulated, so the whole room was meshed without penumbra lines (3.1 % from its twin);
+/// version 5 gives up on that region's lines only.
 #[test]
 fn slivers_and_zero_area_triangles_render_like_plain_quads() {
-    let (plain, a) = render_room(&room_gltf(false), 0);
-    let (bad, b) = render_room(&room_gltf(true), 0);
-    let err = hemirad::metrics::relative_l2(&bad, &plain, None).expect("same size");
-    let total =
-        |im: &hemirad::render::LinearImage| im.pixels.iter().map(|p| f64::from(p[0] + p[1] + p[2])).sum::<f64>();
-    println!("room: pixel sums {} and {}", total(&plain), total(&bad));
-    let off: Vec<bool> = plain.pixels.iter().map(|p| p[0] < 2.0).collect();
-    let off_err = hemirad::metrics::relative_l2(&bad, &plain, Some(&off)).expect("same size");
-    println!("room: off the light {:.3} %", off_err * 100.0);
-    println!(
-        "room: plain {} elements / {} patches, slivers {} elements / {} patches ({:?}): relative L2 {:.3} %",
-        a.model.mesh.elements.len(),
-        a.model.mesh.patches.len(),
-        b.model.mesh.elements.len(),
-        b.model.mesh.patches.len(),
-        b.model.mesh.stats.contact,
-        err * 100.0
-    );
-    assert_eq!(b.model.mesh.stats.contact.slivers, 4, "the slivers were not re-triangulated");
-    // The target: within what the solve's own noise changes.
-    assert!(err < 0.005, "relative L2 {err}");
+    for meshing in [hemirad::settings::DEFAULT_MESHING, 5] {
+        let (plain, a) = render_room(&room_gltf(false), 0, meshing);
+        let (bad, b) = render_room(&room_gltf(true), 0, meshing);
+        let err = hemirad::metrics::relative_l2(&bad, &plain, None).expect("same size");
+        let total =
+            |im: &hemirad::render::LinearImage| im.pixels.iter().map(|p| f64::from(p[0] + p[1] + p[2])).sum::<f64>();
+        println!("room, meshing {meshing}: pixel sums {} and {}", total(&plain), total(&bad));
+        let off: Vec<bool> = plain.pixels.iter().map(|p| p[0] < 2.0).collect();
+        let off_err = hemirad::metrics::relative_l2(&bad, &plain, Some(&off)).expect("same size");
+        println!("room, meshing {meshing}: off the light {:.3} %", off_err * 100.0);
+        println!(
+            "room, meshing {meshing}: plain {} elements / {} patches, slivers {} elements / {} patches ({:?}): \
+             relative L2 {:.3} %",
+            a.model.mesh.elements.len(),
+            a.model.mesh.patches.len(),
+            b.model.mesh.elements.len(),
+            b.model.mesh.patches.len(),
+            b.model.mesh.stats.contact,
+            err * 100.0
+        );
+        assert_eq!(b.model.mesh.stats.contact.slivers, 4, "the slivers were not re-triangulated");
+        if meshing >= 5 {
+            assert!(b.model.mesh.stats.contact.cut > 0, "the penumbra lines were given up everywhere");
+        }
+        // The target: within what the solve's own noise changes.
+        assert!(err < 0.005, "meshing {meshing}: relative L2 {err}");
+    }
 }

@@ -73,13 +73,17 @@ fn cornell_row(settings: Settings) -> Row {
 fn readme_accuracy_table() {
     let rows = [
         ("defaults", Settings::default()),
-        ("`--meshing 4`", Settings { meshing: Some(4), ..Settings::default() }),
+        ("`--meshing 5`", Settings { meshing: Some(5), ..Settings::default() }),
         ("`--form-factors hemicube`", Settings { form_factors: FormFactors::Hemicube, ..Settings::default() }),
         (
             "`--elements 3500 --hemicube 100`",
             Settings { elements: Some(3500), hemicube: Some(100), ..Settings::default() },
         ),
         ("`--adaptive --elements 5000`", Settings { elements: Some(5000), adaptive: true, ..Settings::default() }),
+        (
+            "`--adaptive --elements 5000 --meshing 5`",
+            Settings { elements: Some(5000), adaptive: true, meshing: Some(5), ..Settings::default() },
+        ),
     ];
     println!("| settings | elements | shots | solve | all pixels | pixels not seeing the light |");
     for (name, settings) in rows {
@@ -136,17 +140,16 @@ fn sun_and_sky_at_the_defaults_are_close_to_the_path_tracer() {
     assert!(sky < 0.018, "sun and sky: {sky}");
 }
 
-/// Adaptive meshing reaches the uniform default mesh's error off the light with at least three
-/// times fewer elements (`hemirad render --adaptive --elements 5000`, which takes R = 256).
-/// Meshing version 4 (penumbra lines, asked for by name) at the defaults otherwise: measured
-/// 0.98 % off the light (seeds 1 and 2: 0.98 and 1.00 %), where version 3 measures 1.11 % and
-/// version 4 without the reconstruction's area weights 1.07 %.
+/// Meshing version 5 (penumbra lines, asked for by name) at the defaults otherwise: measured
+/// 0.98 % off the light (seeds 1 and 2: 1.03 and 0.99 %), where version 3 measures 1.11 %.
 #[test]
 fn penumbra_meshing_is_within_one_per_cent_of_the_path_tracer() {
-    let (_, off_light, _) = cornell_error(Settings { meshing: Some(4), ..Settings::default() });
+    let (_, off_light, _) = cornell_error(Settings { meshing: Some(5), ..Settings::default() });
     assert!(off_light < 0.0105, "pixels not seeing the light: {off_light}");
 }
 
+/// Adaptive meshing reaches the uniform default mesh's error off the light with at least three
+/// times fewer elements (`hemirad render --adaptive --elements 5000`, which takes R = 256).
 #[test]
 fn adaptive_meshing_matches_the_uniform_error_with_a_third_of_the_elements() {
     let (_, uniform, n_uniform) = cornell_error(Settings::default());
@@ -166,33 +169,41 @@ fn adaptive_meshing_matches_the_uniform_error_with_a_third_of_the_elements() {
 #[test]
 fn the_progressive_solver_matches_the_reference_solver() {
     let scene = load_slice(hemirad::DEFAULT_SCENE, &NoExternal, "cornell.gltf", &ImportLimits::default()).unwrap();
-    let mut reference = None;
-    for mode in [FormFactors::Hybrid, FormFactors::Hemicube, FormFactors::Raycast] {
-        let settings = Settings { elements: Some(2000), form_factors: mode, ..Settings::default() };
-        let prepared = pipeline::prepare(scene.clone(), &settings, &Caps::default(), 0.0, &CancelToken::new()).unwrap();
-        let solved = pipeline::solve(&prepared, &CancelToken::new(), &mut Quiet);
-        let mesh = &solved.model.mesh;
-        let b: Vec<Rgb> = solved.display.iter().map(|v| v.0).collect();
-        // Meshing does not depend on the row source: one reference serves every mode.
-        let reference = reference.get_or_insert_with(|| hemirad::reference::solve(&scene, mesh));
-        assert_eq!(reference.radiosity.len(), mesh.elements.len(), "{mode:?}");
-        let error = element_error(mesh, &b, &reference.radiosity);
-        println!(
-            "Cornell box, {} elements, {mode:?}: element error {:.3} % against the reference ({:.1} s, {} rays)",
-            mesh.elements.len(),
-            100.0 * error,
-            reference.seconds,
-            reference.rays
-        );
-        // Measured: hybrid 0.27 %, hemicube 1.00 %, raycast 0.35 % (`cargo test --test it
-        // progressive_solver_matches -- --nocapture`); the reference's own error here is about
-        // 0.1 % (`reference::tests::the_reference_solver_converges`).
-        let bound = match mode {
-            FormFactors::Hybrid => 0.007,
-            FormFactors::Hemicube => 0.022,
-            FormFactors::Raycast => 0.009,
-        };
-        assert!(error < bound, "{mode:?}: element error {error}");
+    // The default meshing, and version 5's penumbra lines (whose slivers once seemed to put the
+    // hybrid at 2.4 %: the reference had scaled its ray lift to a far, unused mesh position).
+    for meshing in [hemirad::settings::DEFAULT_MESHING, 5] {
+        let mut reference = None;
+        for mode in [FormFactors::Hybrid, FormFactors::Hemicube, FormFactors::Raycast] {
+            let settings =
+                Settings { elements: Some(2000), form_factors: mode, meshing: Some(meshing), ..Settings::default() };
+            let prepared =
+                pipeline::prepare(scene.clone(), &settings, &Caps::default(), 0.0, &CancelToken::new()).unwrap();
+            let solved = pipeline::solve(&prepared, &CancelToken::new(), &mut Quiet);
+            let mesh = &solved.model.mesh;
+            let b: Vec<Rgb> = solved.display.iter().map(|v| v.0).collect();
+            // Meshing does not depend on the row source: one reference serves every mode.
+            let reference = reference.get_or_insert_with(|| hemirad::reference::solve(&scene, mesh));
+            assert_eq!(reference.radiosity.len(), mesh.elements.len(), "{mode:?}");
+            let error = element_error(mesh, &b, &reference.radiosity);
+            println!(
+                "Cornell box, meshing {meshing}, {} elements, {mode:?}: element error {:.3} % against the reference \
+             ({:.1} s, {} rays)",
+                mesh.elements.len(),
+                100.0 * error,
+                reference.seconds,
+                reference.rays
+            );
+            // Measured (version 3, version 5): hybrid 0.27 %, 0.26 %; hemicube 1.00 %, 0.88 %;
+            // raycast 0.35 %, 0.31 % (`cargo test --test it progressive_solver_matches --
+            // --nocapture`); the reference's own error here is about 0.1 %
+            // (`reference::tests::the_reference_solver_converges`).
+            let bound = match mode {
+                FormFactors::Hybrid => 0.007,
+                FormFactors::Hemicube => 0.022,
+                FormFactors::Raycast => 0.009,
+            };
+            assert!(error < bound, "meshing {meshing}, {mode:?}: element error {error}");
+        }
     }
 }
 
