@@ -291,18 +291,23 @@ pub fn conform(
             .ok()
             .flatten()
         };
-        if rules.robust && attempt(&segs, positions, &mut out).is_none() {
+        let done = if !rules.robust {
+            retriangulate(tris, &group, planes[k].n, &boundary, &segs, snap, positions, &mut out)
+        } else if attempt(&segs, positions, &mut out).is_some() {
+            Some(())
+        } else if group.iter().any(|&i| shadow_count[i] > 0) {
             // Without its shadow lines (their ends on the region's edges stay, so its neighbours
             // still conform): the rest of the scene keeps its own.
             out.truncate(before.0);
             positions.truncate(before.1);
+            stats.shadows_unmeshed += 1;
             let other: Vec<[End; 2]> =
                 group.iter().flat_map(|&i| segments[i][shadow_count[i]..].iter().copied()).collect();
-            stats.shadows_unmeshed += 1;
-            attempt(&other, positions, &mut out)?;
-        } else if !rules.robust {
-            retriangulate(tris, &group, planes[k].n, &boundary, &segs, snap, positions, &mut out)?;
-        }
+            attempt(&other, positions, &mut out)
+        } else {
+            None
+        };
+        done?;
         stats.pieces += out.len() - before.0;
         if out.len() > limit {
             return None;
