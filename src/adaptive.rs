@@ -59,7 +59,7 @@ impl AdaptiveSettings {
             max_elements: ((uniform.max_elements as f64 * self.initial_fraction) as usize).max(1),
             elements_per_patch: ((uniform.elements_per_patch as f64 * self.initial_fraction).round() as usize).max(1),
             // From version 5 refinement finds the penumbrae itself: their lines on the coarse
-            // start took budget from it (Cornell box, 5 000 elements: 1.05 → 1.37 % off the light).
+            // start took the budget it needed elsewhere (README, "Accuracy").
             penumbrae: uniform.penumbrae && !uniform.robust_cuts,
             ..*uniform
         }

@@ -120,11 +120,11 @@ pub struct Settings {
 /// The latest meshing rules ([`Settings::meshing`]).
 pub const MESHING: u32 = 5;
 
-/// The meshing rules a job gets when it names none. Version 5's penumbra lines take the Cornell
-/// box from 1.11 to 0.98 % off the light (and pass the reference-solver and sliver-twin checks
-/// that version 4 failed), but adaptive meshing at a quarter of the elements then falls 5 % behind
-/// the uniform mesh, where with version 3 it matches it, and the solve takes about 15 % longer
-/// (README, "Accuracy"); until that is answered it is asked for by name.
+/// The meshing rules a job gets when it names none. Version 5's penumbra lines bring the Cornell
+/// box closer to the path tracer (and pass the reference-solver and sliver-twin checks that
+/// version 4 failed), but adaptive meshing then falls behind the uniform mesh, where with version
+/// 3 it matches it, and the solve takes longer (README, "Accuracy", has the figures); until that
+/// is answered it is asked for by name.
 pub const DEFAULT_MESHING: u32 = 3;
 
 /// The meshing rules of a kept job whose settings name none: it was meshed before versions were

@@ -38,8 +38,8 @@ pub const PARALLEL: f64 = 1e-9;
 
 /// Cuts of `tris` along the outlines of their covers (see the module docs). `planes` are the
 /// triangles' planes; `two_sided` says which triangles radiate from both sides (either side can be
-/// covered); `extent` is the scene's bounding-box diagonal; `clip.snap` the distance below which points
-/// coincide. `skipped` counts 1 if the pairs exceeded [`MAX_TESTS`]; `silhouettes` counts the
+/// covered); `extent` is the scene's bounding-box diagonal; `clip.snap` the distance below which
+/// points coincide. `skipped` counts 1 if the pairs exceeded [`MAX_TESTS`]; `silhouettes` counts the
 /// outline edges that cut something.
 pub(super) fn cover_cuts(
     positions: &[DVec3],

@@ -68,7 +68,8 @@ pub const MAX_TESTS: usize = 50_000_000;
 
 /// Shadow lines of `casters` on `tris` (see the module docs), on the sides that can receive the
 /// light (a one-sided triangle's front; both sides of a `two_sided` one). `planes` are the triangles' planes;
-/// `extent` the scene's bounding-box diagonal; `clip` how segments are clipped (`snap`: the distance below which points coincide).
+/// `extent` the scene's bounding-box diagonal; `clip` how segments are clipped (`clip.snap`: the
+/// distance below which points coincide).
 pub(super) fn shadow_cuts(
     positions: &[DVec3],
     tris: &[Tri],
