@@ -980,16 +980,22 @@ mod tests {
         assert!(change < 0.003, "{change}");
     }
 
+    /// A small light at z = 0 facing +z (surface 0) and a wide grey receiver at z = 1 facing −z
+    /// (surface 1), and the grey material.
+    fn light_under_plate() -> (Scene, usize) {
+        let mut s = Scene::new();
+        let light = s.add_material(material(0.0, 1.0));
+        let grey = s.add_material(material(0.5, 0.0));
+        quad(&mut s, light, Vec3::new(0.45, 0.45, 0.0), Vec3::X * 0.1, Vec3::Y * 0.1);
+        quad(&mut s, grey, Vec3::new(-1.0, -1.0, 1.0), Vec3::Y * 3.0, Vec3::X * 3.0);
+        (s, grey)
+    }
+
     /// A plate over an emitter with a blocker between: the part of the plate in the blocker's
     /// shadow gets nothing, the rest what an unblocked plate would.
     #[test]
     fn an_occluder_casts_a_shadow_and_a_covered_element_is_dark() {
-        let mut s = Scene::new();
-        let light = s.add_material(material(0.0, 1.0));
-        let grey = s.add_material(material(0.5, 0.0));
-        // A small light at z = 0 facing +z, a wide receiver at z = 1 facing −z.
-        quad(&mut s, light, Vec3::new(0.45, 0.45, 0.0), Vec3::X * 0.1, Vec3::Y * 0.1);
-        quad(&mut s, grey, Vec3::new(-1.0, -1.0, 1.0), Vec3::Y * 3.0, Vec3::X * 3.0);
+        let (mut s, _) = light_under_plate();
         // A blocker at z = 0.5 over the light's +x half of the sky.
         let blocker = s.add_material(material(0.0, 0.0));
         quad(&mut s, blocker, Vec3::new(0.5, -1.0, 0.5), Vec3::Y * 3.0, Vec3::X * 2.0);
@@ -1016,11 +1022,7 @@ mod tests {
     /// light and the ceiling (the ceiling behind the light came out lit).
     #[test]
     fn a_position_no_face_uses_changes_nothing() {
-        let mut s = Scene::new();
-        let light = s.add_material(material(0.0, 1.0));
-        let grey = s.add_material(material(0.5, 0.0));
-        quad(&mut s, light, Vec3::new(0.45, 0.45, 0.0), Vec3::X * 0.1, Vec3::Y * 0.1);
-        quad(&mut s, grey, Vec3::new(-1.0, -1.0, 1.0), Vec3::Y * 3.0, Vec3::X * 3.0);
+        let (mut s, grey) = light_under_plate();
         // A blocker 1 cm in front of the receiver.
         quad(&mut s, grey, Vec3::new(0.5, -1.0, 0.99), Vec3::Y * 3.0, Vec3::X * 2.0);
         let mut mesh = Mesh::build(&s, &MeshSettings::new(400));
