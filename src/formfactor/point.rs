@@ -91,3 +91,28 @@ impl RowSource<LightShot> for PointLightRows {
         Ok(Coverage { elements, occluders: 0.0, escaped: 1.0 - elements })
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::color::Rgb;
+    use crate::scene::Named;
+
+    /// A hard-edged cone of half-angle θ covers `2π (1 − cos θ)`, whichever way it points: the
+    /// integral is taken in the cone's own frame.
+    #[test]
+    fn a_spot_s_solid_angle_does_not_depend_on_its_axis() {
+        let half = 0.5f32;
+        let exact = 2.0 * PI * (1.0 - f64::from(half).cos());
+        for axis in [Vec3::Z, Vec3::X, Vec3::new(0.6, -0.8, 0.0)] {
+            let light = PointLight {
+                node: Named { index: 0, name: None },
+                position: Vec3::ZERO,
+                intensity: Rgb::splat(1.0),
+                spot: Some(Spot { axis, inner: half, outer: half }),
+            };
+            let omega = light_solid_angle(&light);
+            assert!((omega - exact).abs() < 1e-3 * exact, "axis {axis}: {omega} against {exact}");
+        }
+    }
+}
