@@ -183,7 +183,7 @@ fn the_progressive_solver_matches_the_reference_solver() {
             let b: Vec<Rgb> = solved.display.iter().map(|v| v.0).collect();
             // Meshing does not depend on the row source: one reference serves every mode.
             let reference = reference.get_or_insert_with(|| hemirad::reference::solve(&scene, mesh));
-            assert_eq!(reference.radiosity.len(), mesh.elements.len(), "{mode:?}");
+            assert_eq!(reference.radiosity.len(), mesh.elements.len(), "meshing {meshing}, {mode:?}");
             let error = element_error(mesh, &b, &reference.radiosity);
             println!(
                 "Cornell box, meshing {meshing}, {} elements, {mode:?}: element error {:.3} % against the reference \
@@ -193,8 +193,8 @@ fn the_progressive_solver_matches_the_reference_solver() {
                 reference.seconds,
                 reference.rays
             );
-            // Measured (version 3, version 5): hybrid 0.27 %, 0.26 %; hemicube 1.00 %, 0.88 %;
-            // raycast 0.35 %, 0.31 % (`cargo test --test it progressive_solver_matches --
+            // Measured (version 3, version 5): hybrid 0.23 %, 0.26 %; hemicube 1.08 %, 0.88 %;
+            // raycast 0.29 %, 0.31 % (`cargo test --test it progressive_solver_matches --
             // --nocapture`); the reference's own error here is about 0.1 %
             // (`reference::tests::the_reference_solver_converges`).
             let bound = match mode {
