@@ -519,12 +519,12 @@ components:
     width:
       name: width
       in: query
-      description: Image width, pixels (a missing side follows the aspect ratio); at most the server's image limit.
+      description: Image width, pixels; at most the server's image limit. A missing side follows the job's aspect ratio, up to that limit.
       schema: {$ref: '#/components/schemas/SettingsInput/properties/width'}
     height:
       name: height
       in: query
-      description: Image height, pixels; at most the server's image limit.
+      description: Image height, pixels; at most the server's image limit (see width).
       schema: {$ref: '#/components/schemas/SettingsInput/properties/height'}
     exposure:
       name: exposure
@@ -635,12 +635,12 @@ components:
           type: integer
           minimum: 1
           maximum: 4096
-          description: 'Image width in pixels (default 512, or from the height and the camera''s aspect ratio).'
+          description: 'Image width in pixels (default 512, or from the height and the camera''s aspect ratio, up to the image limit).'
         height:
           type: integer
           minimum: 1
           maximum: 4096
-          description: 'Image height in pixels (default from the width and the camera''s aspect ratio).'
+          description: 'Image height in pixels (default from the width and the camera''s aspect ratio, up to the image limit).'
         elements:
           type: integer
           minimum: 1
@@ -762,12 +762,12 @@ components:
           type: [integer, 'null']
           minimum: 1
           maximum: 4096
-          description: 'Image width in pixels (default 512, or from the height and the camera''s aspect ratio).'
+          description: 'Image width in pixels (default 512, or from the height and the camera''s aspect ratio, up to the image limit).'
         height:
           type: [integer, 'null']
           minimum: 1
           maximum: 4096
-          description: 'Image height in pixels (default from the width and the camera''s aspect ratio).'
+          description: 'Image height in pixels (default from the width and the camera''s aspect ratio, up to the image limit).'
         elements:
           type: integer
           minimum: 1

@@ -32,10 +32,10 @@ pub const MAX_EXPOSURE_STOPS: f64 = 64.0;
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize, clap::Args)]
 #[serde(default, deny_unknown_fields)]
 pub struct Settings {
-    /// Image width in pixels (default 512, or from the height and the camera's aspect ratio).
+    /// Image width in pixels (default 512, or from the height and the camera's aspect ratio, up to the image limit).
     #[arg(long)]
     pub width: Option<usize>,
-    /// Image height in pixels (default from the width and the camera's aspect ratio).
+    /// Image height in pixels (default from the width and the camera's aspect ratio, up to the image limit).
     #[arg(long)]
     pub height: Option<usize>,
     /// Element budget for meshing (receivers) [default: 20000, or with a time limit and uniform
@@ -215,6 +215,21 @@ impl Default for Settings {
     }
 }
 
+/// An image's size from the sides a request gives (`None` when it gives neither), `aspect` =
+/// width ÷ height of the picture it follows: a given side is kept as given (the caller checks it
+/// against `caps`); a missing one follows the aspect but stops at its cap, so a size the limits
+/// allow on the side the caller chose is never refused for the side it did not (that picture is
+/// cropped to the cap rather than squeezed: the camera keeps its vertical field of view).
+pub fn image_size(width: Option<usize>, height: Option<usize>, aspect: f64, caps: &Caps) -> Option<(usize, usize)> {
+    let side = |x: f64, cap: usize| (x.round() as usize).clamp(1, cap.max(1));
+    match (width, height) {
+        (Some(w), Some(h)) => Some((w, h)),
+        (Some(w), None) => Some((w, side(w as f64 / aspect, caps.max_height))),
+        (None, Some(h)) => Some((side(h as f64 * aspect, caps.max_width), h)),
+        (None, None) => None,
+    }
+}
+
 /// Upper bounds on settings (the server's are configurable; the CLI uses the defaults).
 #[derive(Clone, Debug, PartialEq)]
 pub struct Caps {
@@ -383,21 +398,17 @@ impl Settings {
         Display { exposure: self.exposure, tonemap: self.tonemap }
     }
 
-    /// Image size: explicit sizes win; a missing one follows the camera's aspect (1:1 if none).
-    /// With neither given, [`DEFAULT_WIDTH`] wide, shrunk (keeping the aspect) to fit `caps`.
+    /// Image size: explicit sizes win; a missing one follows the camera's aspect (1:1 if none),
+    /// by [`image_size`]. With neither given, [`DEFAULT_WIDTH`] wide, shrunk (keeping the aspect)
+    /// to fit `caps`.
     pub fn image_size(&self, camera: &Camera, caps: &Caps) -> (usize, usize) {
         let aspect = f64::from(camera.aspect().unwrap_or(1.0)).clamp(1e-3, 1e3);
-        let tall = |w: f64| ((w / aspect).round() as usize).max(1);
-        let wide = |h: f64| ((h * aspect).round() as usize).max(1);
-        match (self.width, self.height) {
-            (Some(w), Some(h)) => (w, h),
-            (Some(w), None) => (w, tall(w as f64)),
-            (None, Some(h)) => (wide(h as f64), h),
-            (None, None) => {
-                let w = (DEFAULT_WIDTH.min(caps.max_width) as f64).min(caps.max_height as f64 * aspect).max(1.0);
-                (w.round() as usize, tall(w).min(caps.max_height))
-            }
-        }
+        let fitted = || {
+            let w = (DEFAULT_WIDTH.min(caps.max_width) as f64).min(caps.max_height as f64 * aspect);
+            (w.round() as usize).max(1)
+        };
+        let width = self.width.or_else(|| self.height.is_none().then(fitted));
+        image_size(width, self.height, aspect, caps).unwrap_or((1, 1))
     }
 
     /// `self` with each setting that was not given and whose default lies beyond `caps` at the

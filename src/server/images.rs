@@ -30,17 +30,13 @@ pub struct Variant {
 
 impl Variant {
     /// Resolves a request: a missing size follows the job's image (keeping its aspect ratio when
-    /// only one side is given); exposure and tone curve default to the job's.
+    /// only one side is given, up to the image limit: [`crate::settings::image_size`]); exposure
+    /// and tone curve default to the job's.
     pub fn resolve(format: Format, q: &ImageQuery, job: &JobRecord, config: &Config) -> Result<Variant, ApiError> {
         let (w0, h0) = (job.scene.width.max(1), job.scene.height.max(1));
         let aspect = w0 as f64 / h0 as f64;
-        let (width, height) = match (q.width, q.height) {
-            (Some(w), Some(h)) => (w, h),
-            (Some(w), None) => (w, ((w as f64 / aspect).round() as usize).max(1)),
-            (None, Some(h)) => (((h as f64 * aspect).round() as usize).max(1), h),
-            (None, None) => (w0, h0),
-        };
         let caps = &config.caps;
+        let (width, height) = crate::settings::image_size(q.width, q.height, aspect, caps).unwrap_or((w0, h0));
         if width == 0 || height == 0 || width > caps.max_width || height > caps.max_height {
             return Err(ApiError::Unprocessable(format!(
                 "image {width}×{height} is outside the limits 1..={}×1..={}",

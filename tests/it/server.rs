@@ -1136,6 +1136,33 @@ fn a_time_limit_plans_the_mesh_at_submission_and_the_job_keeps_the_choice() {
     assert!(get(&s.url(&format!("/v1/jobs/{id}/report.json"))).json()["budget"].is_null());
 }
 
+/// A side the limits allow is never refused for the side the client left out: that one follows
+/// the picture's aspect up to the image limit (a job on a 4:3 camera given only its height, an
+/// image of a 1:4 job given only its width), and an explicit side past the limit still is.
+#[test]
+fn a_missing_image_side_stops_at_the_image_limit() {
+    let mut config = test_config();
+    config.caps.max_width = 64;
+    config.caps.max_height = 64;
+    let s = TestServer::start(config);
+    let doc = openapi();
+    let example = &doc["paths"]["/v1/jobs"]["post"]["requestBody"]["content"]["multipart/form-data"]["example"];
+    let scene = example["scene"].as_str().expect("the example's scene part");
+    let job = submit(&s, "height=64&elements=200&hemicube=16", "model/gltf+json", scene.as_bytes());
+    let id = job["id"].as_str().unwrap();
+    let done = wait_state(&s, id, "converged");
+    assert_eq!((done["scene"]["width"].as_u64(), done["scene"]["height"].as_u64()), (Some(64), Some(64)), "{done}");
+
+    let tall = submit_cornell(&s, "width=16&height=64&elements=200&hemicube=16");
+    wait_state(&s, &tall, "converged");
+    let png = get(&s.url(&format!("/v1/jobs/{tall}/image.png?width=64")));
+    assert_eq!(png.status, 200, "{}", String::from_utf8_lossy(&png.body));
+    assert_eq!(decode_png(&png.body).dimensions(), (64, 64));
+    let png = get(&s.url(&format!("/v1/jobs/{tall}/image.png?height=32")));
+    assert_eq!(decode_png(&png.body).dimensions(), (8, 32), "the aspect is kept within the limit");
+    get(&s.url(&format!("/v1/jobs/{tall}/image.png?width=65"))).problem(422, "unprocessable");
+}
+
 #[test]
 fn the_validator_catches_what_the_schemas_forbid() {
     // So that `conforms` passing means something.
