@@ -105,14 +105,6 @@ pub enum FormFactors {
 }
 
 impl FormFactors {
-    pub fn as_str(self) -> &'static str {
-        match self {
-            FormFactors::Hemicube => "hemicube",
-            FormFactors::Hybrid => "hybrid",
-            FormFactors::Raycast => "raycast",
-        }
-    }
-
     /// The row source of this method for `model`, with hemicubes of `resolution`.
     pub fn source<'s>(self, model: &Model, resolution: usize) -> Box<dyn for<'a> RowSource<PatchShot<'a>> + 's> {
         match self {
@@ -175,4 +167,50 @@ pub(crate) fn spread_points(p: &[DVec3; 3], n: usize) -> impl Iterator<Item = DV
             std::iter::once(up).chain(down).map(move |[a, b]| p[0] + (p[1] - p[0]) * a + (p[2] - p[0]) * b)
         })
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The centroids of the `n²` lattice triangles, built from their corners: the `(i, j)` "up"
+    /// triangle has barycentric corners `(i, j)`, `(i+1, j)`, `(i, j+1)` (in strips), the "down" one
+    /// `(i+1, j)`, `(i, j+1)`, `(i+1, j+1)` while it stays inside.
+    fn lattice_centroids(p: &[DVec3; 3], n: usize) -> Vec<DVec3> {
+        let at = |a: usize, b: usize| {
+            let (a, b) = (a as f64 / n as f64, b as f64 / n as f64);
+            p[0] * (1.0 - a - b) + p[1] * a + p[2] * b
+        };
+        let mut out = Vec::new();
+        for i in 0..n {
+            for j in 0..n - i {
+                out.push((at(i, j) + at(i + 1, j) + at(i, j + 1)) / 3.0);
+                if i + j + 1 < n {
+                    out.push((at(i + 1, j) + at(i, j + 1) + at(i + 1, j + 1)) / 3.0);
+                }
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn spread_points_are_the_subdivision_centroids() {
+        let p = [DVec3::new(0.3, -1.0, 2.0), DVec3::new(2.5, 0.5, 1.0), DVec3::new(-0.5, 1.5, 0.25)];
+        for n in 1..=6 {
+            let mut left: Vec<DVec3> = spread_points(&p, n).collect();
+            assert_eq!(left.len(), n * n, "n = {n}");
+            // Points are 1/(3n) of an edge apart at least, so each has one match.
+            for w in lattice_centroids(&p, n) {
+                let k = left.iter().position(|g| (*g - w).length() < 1e-12);
+                assert!(k.is_some(), "n = {n}: no point at {w}");
+                left.swap_remove(k.unwrap_or_default());
+            }
+        }
+    }
+
+    #[test]
+    fn the_sample_counts_are_the_points_spread() {
+        let p = [DVec3::ZERO, DVec3::X, DVec3::Y];
+        assert_eq!(spread_points(&p, sun::SUN_STRIPS).count(), sun::SUN_SAMPLES);
+    }
 }
