@@ -669,6 +669,68 @@ mod tests {
         assert!((f[0] - exact).abs() < 0.02 * exact, "{} vs {exact}", f[0]);
     }
 
+    /// Drawing each patch as one tree and resolving every pixel to the leaf holding its point gives
+    /// the row that drawing each face on its own gives: the point of [`DrawList`]'s trees.
+    #[test]
+    fn trees_give_the_row_of_their_faces_drawn_one_by_one() {
+        use crate::mesh::{Mesh, MeshSettings};
+        use crate::scene::{load_slice, ImportLimits, NoExternal};
+        let scene = load_slice(crate::DEFAULT_SCENE, &NoExternal, "cornell.gltf", &ImportLimits::default()).unwrap();
+        let mesh = Mesh::build(&scene, &MeshSettings::new(2000));
+        let trees = DrawList::build(&mesh);
+        assert!(trees.tree.iter().filter(|&&t| t != NO_TREE).count() * 4 > trees.tris.len(), "mostly trees");
+        let faces = DrawList {
+            positions: mesh.positions.clone(),
+            tris: mesh.faces.iter().map(|f| f.v).collect(),
+            face: (0..mesh.faces.len() as u32).collect(),
+            tree: vec![NO_TREE; mesh.faces.len()],
+            trees: Vec::new(),
+            tree_faces: Vec::new(),
+            elements: mesh.faces.iter().map(|f| [f.front, f.back]).collect(),
+        };
+        let n = mesh.elements.len();
+        let mut h = Hemicube::new(128, n);
+        let mut worst: f64 = 0.0;
+        for k in [0, n / 5, 2 * n / 5, 3 * n / 5, 4 * n / 5, n - 1] {
+            let e = &mesh.elements[k];
+            let eye = e.centroid + e.normal * (1e-4 * e.area.sqrt());
+            let (tx, ty) = e.normal.any_orthonormal_pair();
+            let mut row = |draw: &DrawList| {
+                let local: Vec<Vec3> = draw
+                    .positions
+                    .iter()
+                    .map(|p| {
+                        let d = *p - eye;
+                        Vec3::new(d.dot(tx) as f32, d.dot(ty) as f32, d.dot(e.normal) as f32)
+                    })
+                    .collect();
+                let sides: Vec<u32> = draw
+                    .face
+                    .iter()
+                    .map(|&f| {
+                        let f = &mesh.faces[f as usize];
+                        match (f.normal.dot(eye) > f.offset, f.back) {
+                            (true, _) => 0,
+                            (false, NO_ELEMENT) => OCCLUDER,
+                            (false, _) => 1,
+                        }
+                    })
+                    .collect();
+                let cov = h.render(&local, draw, &sides, 1e-6, Resolution::Full, &|| false).unwrap();
+                let mut row = vec![0.0; n];
+                h.drain(|j, v| row[j] += v);
+                (cov, row)
+            };
+            let ((ct, rt), (cf, rf)) = (row(&trees), row(&faces));
+            assert!((ct.elements - cf.elements).abs() < 1e-4, "element {k}: {ct:?} vs {cf:?}");
+            let total: f64 = rf.iter().sum();
+            let moved: f64 = rt.iter().zip(&rf).map(|(a, b)| (a - b).abs()).sum();
+            worst = worst.max(moved / total);
+        }
+        // Only pixels whose centre lies on a split line can change hands.
+        assert!(worst < 5e-3, "{worst}");
+    }
+
     #[test]
     fn interruption_is_honoured() {
         let verts = vec![Vec3::new(0.0, 0.0, 1.0); 3];
