@@ -602,6 +602,34 @@ mod tests {
         }
     }
 
+    /// A vertex's code names the one face whose frustum holds it, in `FACES` order, so the fast path
+    /// draws it there unclipped; below the horizon or nearer than `near` it gets a code that sends its
+    /// triangles to the clipper, which alone cuts them at the horizon and the near plane.
+    #[test]
+    fn vertex_codes_name_the_frustum_or_send_to_the_clipper() {
+        let near = 1e-3;
+        let cases = [
+            (Vec3::new(0.1, -0.2, 1.0), 0),
+            (Vec3::new(2.0, 0.5, 1.0), 1),
+            (Vec3::new(-2.0, 0.5, 1.0), 2),
+            (Vec3::new(0.5, 2.0, 1.0), 3),
+            (Vec3::new(0.5, -2.0, 1.0), 4),
+            (Vec3::new(0.0, 0.0, 1.0), 0),
+            (Vec3::new(1.0, 1.0, 1.0), 0),
+            (Vec3::new(1.0, -1.0, 0.5), 1),
+            (Vec3::new(0.3, 0.2, -0.01), BELOW_HORIZON),
+            (Vec3::new(1e-4, -2e-4, 5e-4), INSIDE_NEAR),
+            (Vec3::new(5e-4, 0.0, 1e-5), INSIDE_NEAR),
+        ];
+        for (p, code) in cases {
+            assert_eq!(vertex_face(p, near), code, "{p}");
+            if (code as usize) < FACES.len() {
+                let [x, y, _, w] = FACES[code as usize].to_clip(p);
+                assert!(w > 0.0 && x.abs() <= w && y.abs() <= w, "{p} is inside face {code}'s frustum");
+            }
+        }
+    }
+
     /// A closed box around the eye: every pixel of every face must be owned by some face of it.
     #[test]
     fn a_closed_cube_around_the_eye_covers_every_pixel() {
