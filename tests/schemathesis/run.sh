@@ -6,6 +6,7 @@
 #   tests/schemathesis/run.sh                 # all phases, 100 examples per operation
 #   EXAMPLES=500 tests/schemathesis/run.sh    # more
 #   HEMIRAD=target/debug/hemirad tests/schemathesis/run.sh   # another binary (skips the build)
+#   SEED=1234 tests/schemathesis/run.sh       # replay a run (each run prints its seed at the end)
 #
 # Schemathesis goes into a virtualenv under /tmp (VENV); reports (JUnit XML, NDJSON events) go to
 # REPORTS. The exit status is schemathesis's: 0 when no check failed.
@@ -15,7 +16,9 @@ ROOT=$(cd "$(dirname "$0")/../.." && pwd)
 VENV=${VENV:-/tmp/hemirad-schemathesis-venv}
 PORT=${PORT:-18480}
 EXAMPLES=${EXAMPLES:-100}
-SEED=${SEED:-20261212}
+# A fresh seed each run unless one is given: with a fixed one (20261212) the stateful phase
+# followed none of the submission's links, run after run.
+SEED=${SEED:-}
 REPORTS=${REPORTS:-/tmp/hemirad-schemathesis-report}
 SCHEMATHESIS_VERSION=${SCHEMATHESIS_VERSION:-4.32.5}
 
@@ -59,7 +62,7 @@ status=0
     --url "http://127.0.0.1:$PORT" \
     --checks all \
     --max-examples "$EXAMPLES" \
-    --seed "$SEED" \
+    ${SEED:+--seed "$SEED"} \
     --workers 1 \
     --request-timeout 30 \
     --suppress-health-check too_slow,filter_too_much \
