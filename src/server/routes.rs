@@ -243,7 +243,8 @@ fn settings_from_query(query: &str) -> Result<GivenSettings, ApiError> {
 fn idempotency_key(headers: &HeaderMap) -> Result<Option<String>, ApiError> {
     let Some(v) = headers.get(&IDEMPOTENCY_KEY) else { return Ok(None) };
     let key = v.to_str().map_err(|_| ApiError::BadRequest("the Idempotency-Key must be visible ASCII".into()))?;
-    if key.is_empty() || key.len() > MAX_IDEMPOTENCY_KEY || !key.bytes().all(|b| b.is_ascii_graphic() || b == b' ') {
+    // The document's pattern `^[!-~]+$`: no space, which proxies may fold or trim.
+    if key.is_empty() || key.len() > MAX_IDEMPOTENCY_KEY || !key.bytes().all(|b| b.is_ascii_graphic()) {
         return Err(ApiError::BadRequest(format!(
             "the Idempotency-Key must be 1 to {MAX_IDEMPOTENCY_KEY} visible ASCII characters"
         )));

@@ -913,7 +913,12 @@ fn idempotency_keys_replay_and_dry_runs_do_not_queue() {
     send("key-1", "elements=1500&hemicube=32").problem(422, "idempotency-key-reused");
     let c = send("key-2", SMALL);
     assert_ne!(c.json()["id"], a.json()["id"]);
-    assert_eq!(get(&s.url("/v1/jobs")).json()["jobs"].as_array().unwrap().len(), 2);
+    // The document's pattern is visible ASCII, 1 to 255 characters: the server says the same.
+    for bad in ["key 3".to_owned(), "k".repeat(256)] {
+        send(&bad, SMALL).problem(400, "bad-request");
+    }
+    assert_eq!(send(&"~".repeat(255), SMALL).status, 202);
+    assert_eq!(get(&s.url("/v1/jobs")).json()["jobs"].as_array().unwrap().len(), 3);
 }
 
 #[test]
