@@ -697,14 +697,55 @@ mod tests {
         assert!((f[0] - exact).abs() < 0.02 * exact, "{} vs {exact}", f[0]);
     }
 
+    fn cornell_mesh(elements: usize) -> crate::mesh::Mesh {
+        use crate::mesh::{Mesh, MeshSettings};
+        use crate::scene::{load_slice, ImportLimits, NoExternal};
+        let scene = load_slice(crate::DEFAULT_SCENE, &NoExternal, "cornell.gltf", &ImportLimits::default()).unwrap();
+        Mesh::build(&scene, &MeshSettings::new(elements))
+    }
+
+    /// One shot from just above element `k`'s centroid: where its light went, and its row.
+    fn shoot(
+        h: &mut Hemicube,
+        mesh: &crate::mesh::Mesh,
+        draw: &DrawList,
+        k: usize,
+        resolution: Resolution,
+    ) -> (Coverage, Vec<f64>) {
+        let e = &mesh.elements[k];
+        let eye = e.centroid + e.normal * (1e-4 * e.area.sqrt());
+        let (tx, ty) = e.normal.any_orthonormal_pair();
+        let local: Vec<Vec3> = draw
+            .positions
+            .iter()
+            .map(|p| {
+                let d = *p - eye;
+                Vec3::new(d.dot(tx) as f32, d.dot(ty) as f32, d.dot(e.normal) as f32)
+            })
+            .collect();
+        let sides: Vec<u32> = draw
+            .face
+            .iter()
+            .map(|&f| {
+                let f = &mesh.faces[f as usize];
+                match (f.normal.dot(eye) > f.offset, f.back) {
+                    (true, _) => 0,
+                    (false, NO_ELEMENT) => OCCLUDER,
+                    (false, _) => 1,
+                }
+            })
+            .collect();
+        let cov = h.render(&local, draw, &sides, 1e-6, resolution, &|| false).unwrap();
+        let mut row = vec![0.0; mesh.elements.len()];
+        h.drain(|j, v| row[j] += v);
+        (cov, row)
+    }
+
     /// Drawing each patch as one tree and resolving every pixel to the leaf holding its point gives
     /// the row that drawing each face on its own gives: the point of [`DrawList`]'s trees.
     #[test]
     fn trees_give_the_row_of_their_faces_drawn_one_by_one() {
-        use crate::mesh::{Mesh, MeshSettings};
-        use crate::scene::{load_slice, ImportLimits, NoExternal};
-        let scene = load_slice(crate::DEFAULT_SCENE, &NoExternal, "cornell.gltf", &ImportLimits::default()).unwrap();
-        let mesh = Mesh::build(&scene, &MeshSettings::new(2000));
+        let mesh = cornell_mesh(2000);
         let trees = DrawList::build(&mesh);
         assert!(trees.tree.iter().filter(|&&t| t != NO_TREE).count() * 4 > trees.tris.len(), "mostly trees");
         let faces = DrawList {
@@ -720,36 +761,8 @@ mod tests {
         let mut h = Hemicube::new(128, n);
         let mut worst: f64 = 0.0;
         for k in [0, n / 5, 2 * n / 5, 3 * n / 5, 4 * n / 5, n - 1] {
-            let e = &mesh.elements[k];
-            let eye = e.centroid + e.normal * (1e-4 * e.area.sqrt());
-            let (tx, ty) = e.normal.any_orthonormal_pair();
-            let mut row = |draw: &DrawList| {
-                let local: Vec<Vec3> = draw
-                    .positions
-                    .iter()
-                    .map(|p| {
-                        let d = *p - eye;
-                        Vec3::new(d.dot(tx) as f32, d.dot(ty) as f32, d.dot(e.normal) as f32)
-                    })
-                    .collect();
-                let sides: Vec<u32> = draw
-                    .face
-                    .iter()
-                    .map(|&f| {
-                        let f = &mesh.faces[f as usize];
-                        match (f.normal.dot(eye) > f.offset, f.back) {
-                            (true, _) => 0,
-                            (false, NO_ELEMENT) => OCCLUDER,
-                            (false, _) => 1,
-                        }
-                    })
-                    .collect();
-                let cov = h.render(&local, draw, &sides, 1e-6, Resolution::Full, &|| false).unwrap();
-                let mut row = vec![0.0; n];
-                h.drain(|j, v| row[j] += v);
-                (cov, row)
-            };
-            let ((ct, rt), (cf, rf)) = (row(&trees), row(&faces));
+            let (ct, rt) = shoot(&mut h, &mesh, &trees, k, Resolution::Full);
+            let (cf, rf) = shoot(&mut h, &mesh, &faces, k, Resolution::Full);
             assert!((ct.elements - cf.elements).abs() < 1e-4, "element {k}: {ct:?} vs {cf:?}");
             let total: f64 = rf.iter().sum();
             let moved: f64 = rt.iter().zip(&rf).map(|(a, b)| (a - b).abs()).sum();
@@ -757,6 +770,35 @@ mod tests {
         }
         // Only pixels whose centre lies on a split line can change hands.
         assert!(worst < 5e-3, "{worst}");
+    }
+
+    /// Every pixel's weight goes to exactly one of the row, the occluders and the sky, at every
+    /// resolution: the row drained is `Coverage::elements`, and the three sum to the total (1).
+    /// The Cornell box is open at the front and its walls are single-sided, so the shots between them
+    /// meet all three.
+    #[test]
+    fn the_row_and_the_coverage_account_for_every_pixel() {
+        let mesh = cornell_mesh(2000);
+        let draw = DrawList::build(&mesh);
+        let n = mesh.elements.len();
+        let mut h = Hemicube::new(64, n);
+        let mut seen = [0.0f64; 3];
+        for k in [0, n / 3, 2 * n / 3, n - 1] {
+            let mut rows = Vec::new();
+            for resolution in [Resolution::Half, Resolution::Full, Resolution::Double] {
+                let (c, row) = shoot(&mut h, &mesh, &draw, k, resolution);
+                let drained: f64 = row.iter().sum();
+                assert!(row.iter().all(|&f| f >= 0.0), "element {k}, {resolution:?}");
+                assert!((drained - c.elements).abs() < 1e-9, "element {k}, {resolution:?}: {drained} vs {c:?}");
+                seen = [seen[0].max(c.elements), seen[1].max(c.occluders), seen[2].max(c.escaped)];
+                let sum = c.elements + c.occluders + c.escaped;
+                assert!((sum - 1.0).abs() < 1e-9, "element {k}, {resolution:?}: {c:?}");
+                rows.push(row);
+            }
+            // Each resolution samples its own pixel centres, so some factor differs between them.
+            assert!(rows[0] != rows[1] && rows[1] != rows[2] || rows[1].iter().all(|&f| f == 0.0), "element {k}");
+        }
+        assert!(seen.iter().all(|&s| s > 1e-3), "each share is met: {seen:?}");
     }
 
     #[test]
