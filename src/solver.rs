@@ -382,10 +382,6 @@ impl<'m> Solver<'m> {
         self.model
     }
 
-    pub fn settings(&self) -> &SolverSettings {
-        &self.settings
-    }
-
     /// Current radiosity per element, W/m² (without the ambient term).
     pub fn radiosity(&self) -> &[Radiosity] {
         &self.radiosity
@@ -946,6 +942,19 @@ mod tests {
     use crate::mesh::MeshSettings;
     use crate::scene::{Material, Scene};
     use glam::Vec3;
+
+    /// The formula and the figures its doc comment gives.
+    #[test]
+    fn the_ambient_shape_and_the_overshoot_factor_are_their_formulas() {
+        for (u, beta) in
+            [(-0.01, 1.0), (0.0, 1.0), (0.01, 0.97), (0.1, 0.7), (0.25, 0.25), (1.0 / 3.0, 0.0), (0.5, 0.0)]
+        {
+            assert!((ambient_shape(u) - beta).abs() < 1e-12, "u = {u}: {}", ambient_shape(u));
+        }
+        for (rho, omega) in [(Rgb::ZERO, 1.0), (Rgb::new(0.3, 0.5, 0.7), 1.15), (Rgb::splat(0.95), 1.5415)] {
+            assert!((overshoot_for(rho) - omega).abs() < 1e-12, "{rho:?}: {}", overshoot_for(rho));
+        }
+    }
 
     /// Two facing unit plates, one emitting `emission` (radiance), one grey.
     fn plates(emission: f64) -> Model {
