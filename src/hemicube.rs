@@ -699,9 +699,7 @@ mod tests {
 
     fn cornell_mesh(elements: usize) -> crate::mesh::Mesh {
         use crate::mesh::{Mesh, MeshSettings};
-        use crate::scene::{load_slice, ImportLimits, NoExternal};
-        let scene = load_slice(crate::DEFAULT_SCENE, &NoExternal, "cornell.gltf", &ImportLimits::default()).unwrap();
-        Mesh::build(&scene, &MeshSettings::new(elements))
+        Mesh::build(&crate::scene::default_scene(), &MeshSettings::new(elements))
     }
 
     /// One shot from just above element `k`'s centroid: where its light went, and its row.

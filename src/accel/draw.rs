@@ -301,12 +301,7 @@ fn place(nodes: &mut [Split], corners: &[[u32; 4]], node: u32, verts: [u32; 3], 
 mod tests {
     use super::*;
     use crate::mesh::MeshSettings;
-    use crate::scene::{self, ImportLimits, NoExternal, Scene};
-
-    fn cornell() -> Scene {
-        scene::load_slice(crate::DEFAULT_SCENE, &NoExternal, "cornell.gltf", &ImportLimits::default())
-            .expect("the built-in scene loads")
-    }
+    use crate::scene::default_scene as cornell;
 
     /// Every face's centroid, located through its draw triangle's tree, finds that face.
     #[test]

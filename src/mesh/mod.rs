@@ -798,7 +798,7 @@ fn smoothing_groups(
 pub(crate) mod tests {
     use super::*;
     use crate::color::Radiance;
-    use crate::scene::Material;
+    use crate::scene::{default_scene as cornell, Material};
 
     pub(crate) fn quad_scene(double_sided: bool) -> Scene {
         let mut s = Scene::new();
@@ -929,17 +929,6 @@ pub(crate) mod tests {
         assert_eq!(groups_at(DVec3::ZERO), 4);
         // A corner inside one plane: one group per side.
         assert_eq!(groups_at(DVec3::new(0.0, 1.0, 0.0)), 2);
-    }
-
-    /// The built-in Cornell box.
-    fn cornell() -> Scene {
-        crate::scene::load_slice(
-            crate::DEFAULT_SCENE,
-            &crate::scene::NoExternal,
-            "cornell.gltf",
-            &crate::scene::ImportLimits::default(),
-        )
-        .expect("the built-in scene loads")
     }
 
     /// The first surface whose glTF node's name contains `n`.

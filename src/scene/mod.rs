@@ -20,6 +20,13 @@ pub use uri::{DirResolver, MapResolver, NoExternal, Resolve};
 use crate::color::{Irradiance, Radiance, Rgb};
 use glam::{DVec3, Vec3};
 
+/// The built-in Cornell box, for the unit tests beside the math.
+#[cfg(test)]
+pub(crate) fn default_scene() -> Scene {
+    load_slice(crate::DEFAULT_SCENE, &NoExternal, crate::DEFAULT_SCENE_NAME, &ImportLimits::default())
+        .expect("the built-in scene loads")
+}
+
 /// Largest diffuse reflectance accepted per channel. A closed scene with ρ = 1 absorbs nothing and the
 /// shooting loop could never converge (docs/references.md §6), so higher values are clamped with a warning.
 pub const MAX_REFLECTANCE: f64 = 0.999;
