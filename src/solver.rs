@@ -969,6 +969,26 @@ mod tests {
         Model::of(&s, &MeshSettings::new(64))
     }
 
+    /// Settling is shooting: a shot limit that falls among the take-backs of over-shot power (the
+    /// positive unshot power already below the threshold) stops the solve there, as anywhere else.
+    #[test]
+    fn the_shot_limit_holds_while_settling() {
+        let model = plates(1.0);
+        let settings = SolverSettings { hemicube: 16, ..SolverSettings::default() };
+        let mut free = Solver::new(&model, settings.clone());
+        assert_eq!(free.run(&CancelToken::new(), &mut Quiet), StopReason::Converged);
+        let mut settling = 0;
+        for m in free.shots.saturating_sub(20)..free.shots {
+            let mut s = Solver::new(&model, SolverSettings { max_shots: Some(m), ..settings.clone() });
+            assert_eq!(s.run(&CancelToken::new(), &mut Quiet), StopReason::MaxShots, "limit {m}");
+            assert_eq!(s.shots, m);
+            if s.unshot_fraction() <= settings.threshold && s.settle_shooter().is_some() {
+                settling += 1;
+            }
+        }
+        assert!(settling > 0, "the last of {} shots settle nothing", free.shots);
+    }
+
     /// A power that is not finite anywhere stops the solve as `NotFinite`: it is neither skipped by
     /// the shooter choice nor taken for convergence.
     #[test]
