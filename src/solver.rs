@@ -989,6 +989,40 @@ mod tests {
         assert!(settling > 0, "the last of {} shots settle nothing", free.shots);
     }
 
+    /// A later shot's eye lies in a member drawn with probability ∝ its power `B A` (and inside it).
+    #[test]
+    fn shot_eyes_are_drawn_by_power() {
+        let model = plates(1.0);
+        let mesh = &model.mesh;
+        let mut solver = Solver::new(&model, SolverSettings::default());
+        let p = (0..mesh.patches.len() as u32).map(PatchId).max_by_key(|&p| mesh.patch_members(p).len()).unwrap();
+        let members = mesh.patch_members(p).to_vec();
+        assert!(members.len() >= 3, "{} members", members.len());
+        // Powers 1 : 2 : 3 : … over the members, whatever their areas.
+        for (k, &e) in members.iter().enumerate() {
+            solver.radiosity[e as usize] = Radiosity(Rgb::splat((k + 1) as f64 / mesh.elements[e as usize].area));
+        }
+        let within = |e: u32, q: DVec3| {
+            let [a, b, c] = mesh.faces[mesh.elements[e as usize].face as usize].v.map(|v| mesh.positions[v as usize]);
+            let n = (b - a).cross(c - a);
+            [(a, b), (b, c), (c, a)].iter().all(|&(u, v)| (v - u).cross(q - u).dot(n) > 0.0)
+        };
+        let draws = 20_000;
+        let mut hits = vec![0usize; members.len()];
+        for i in 0..draws {
+            let [a, b, t] = shot_randoms(7, i as u64);
+            let (eye, _) = solver.power_sample(p, [a, b, t]);
+            let k = members.iter().position(|&e| within(e, eye));
+            hits[k.unwrap_or_else(|| panic!("draw {i}: {eye} is in no member"))] += 1;
+        }
+        let total = (members.len() * (members.len() + 1) / 2) as f64;
+        for (k, &h) in hits.iter().enumerate() {
+            let expected = draws as f64 * (k + 1) as f64 / total;
+            // Five standard deviations of a binomial count.
+            assert!((h as f64 - expected).abs() < 5.0 * expected.sqrt() + 1.0, "member {k}: {h} vs {expected}");
+        }
+    }
+
     /// A power that is not finite anywhere stops the solve as `NotFinite`: it is neither skipped by
     /// the shooter choice nor taken for convergence.
     #[test]
