@@ -713,26 +713,8 @@ mod tests {
         let e = &mesh.elements[k];
         let eye = e.centroid + e.normal * (1e-4 * e.area.sqrt());
         let (tx, ty) = e.normal.any_orthonormal_pair();
-        let local: Vec<Vec3> = draw
-            .positions
-            .iter()
-            .map(|p| {
-                let d = *p - eye;
-                Vec3::new(d.dot(tx) as f32, d.dot(ty) as f32, d.dot(e.normal) as f32)
-            })
-            .collect();
-        let sides: Vec<u32> = draw
-            .face
-            .iter()
-            .map(|&f| {
-                let f = &mesh.faces[f as usize];
-                match (f.normal.dot(eye) > f.offset, f.back) {
-                    (true, _) => 0,
-                    (false, NO_ELEMENT) => OCCLUDER,
-                    (false, _) => 1,
-                }
-            })
-            .collect();
+        let (mut local, mut sides) = (vec![Vec3::ZERO; draw.positions.len()], vec![0; draw.tris.len()]);
+        crate::formfactor::hemicube::view(mesh, draw, eye, [tx, ty, e.normal], &mut local, &mut sides);
         let cov = h.render(&local, draw, &sides, 1e-6, resolution, &|| false).unwrap();
         let mut row = vec![0.0; mesh.elements.len()];
         h.drain(|j, v| row[j] += v);

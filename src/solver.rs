@@ -1018,7 +1018,7 @@ mod tests {
         let total = (members.len() * (members.len() + 1) / 2) as f64;
         for (k, &h) in hits.iter().enumerate() {
             let expected = draws as f64 * (k + 1) as f64 / total;
-            // Five standard deviations of a binomial count.
+            // Five times √expected, which bounds a binomial count's standard deviation.
             assert!((h as f64 - expected).abs() < 5.0 * expected.sqrt() + 1.0, "member {k}: {h} vs {expected}");
         }
     }

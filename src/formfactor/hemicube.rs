@@ -3,9 +3,10 @@
 //! in a frame turned by the shot's angle about its normal.
 
 use super::{Coverage, PatchShot, Resolution, Row, RowSource, EYE_LIFT};
+use crate::accel::DrawList;
 use crate::cancel::{Interrupt, Interrupted};
 use crate::hemicube::{Hemicube, OCCLUDER};
-use crate::mesh::{ElementId, NO_ELEMENT};
+use crate::mesh::{ElementId, Mesh, NO_ELEMENT};
 use crate::model::Model;
 use glam::{DVec3, Vec3};
 
@@ -22,6 +23,28 @@ pub struct Eye {
     pub normal: DVec3,
     pub size: f64,
     pub turn: f64,
+}
+
+/// What [`Hemicube::render`] takes for an eye at `eye` with orthonormal frame `frame` (x, y, and
+/// the normal): the draw list's vertices in that frame into `local`, and into `sides` the side of
+/// each draw triangle the eye sees (0 front, 1 back, or [`OCCLUDER`] for a single-sided back).
+pub(crate) fn view(mesh: &Mesh, draw: &DrawList, eye: DVec3, frame: [DVec3; 3], local: &mut [Vec3], sides: &mut [u32]) {
+    let [tx, ty, n] = frame;
+    for (l, p) in local.iter_mut().zip(&draw.positions) {
+        let d: DVec3 = *p - eye;
+        *l = Vec3::new(d.dot(tx) as f32, d.dot(ty) as f32, d.dot(n) as f32);
+    }
+    // A draw triangle's faces are coplanar: one of them tells which side the eye sees.
+    for (side, &f) in sides.iter_mut().zip(&draw.face) {
+        let f = &mesh.faces[f as usize];
+        *side = if f.normal.dot(eye) - f.offset > 0.0 {
+            0
+        } else if f.back == NO_ELEMENT {
+            OCCLUDER
+        } else {
+            1
+        };
+    }
 }
 
 /// The hemicube and its per-shot scratch: the draw list's vertices in the shooter's frame, and the
@@ -58,21 +81,7 @@ impl HemicubeRows {
         let (ux, uy) = normal.any_orthonormal_pair();
         let (sin, cos) = turn.sin_cos();
         let (tx, ty) = (ux * cos + uy * sin, uy * cos - ux * sin);
-        for (l, p) in self.local.iter_mut().zip(&draw.positions) {
-            let d: DVec3 = *p - eye;
-            *l = Vec3::new(d.dot(tx) as f32, d.dot(ty) as f32, d.dot(normal) as f32);
-        }
-        // A draw triangle's faces are coplanar: one of them tells which side the eye sees.
-        for (side, &f) in self.sides.iter_mut().zip(&draw.face) {
-            let f = &mesh.faces[f as usize];
-            *side = if f.normal.dot(eye) - f.offset > 0.0 {
-                0
-            } else if f.back == NO_ELEMENT {
-                OCCLUDER
-            } else {
-                1
-            };
-        }
+        view(mesh, draw, eye, [tx, ty, normal], &mut self.local, &mut self.sides);
         let near = (NEAR_FRACTION * size) as f32;
         self.hemicube.render(&self.local, draw, &self.sides, near, resolution, interrupted)
     }
