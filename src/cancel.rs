@@ -35,3 +35,34 @@ pub type Interrupt<'a> = &'a (dyn Fn() -> bool + Sync);
 pub fn never() -> bool {
     false
 }
+
+/// How many items a long loop handles between two looks at its interrupt check: often enough
+/// that the slowest per-item work in the crate (a receiver's exact near-field factors) answers
+/// within a fraction of a second, rarely enough that a check reading the clock costs nothing.
+pub const CHECK_EVERY: usize = 4096;
+
+/// Whether a loop at item `k` (counting from 0) must stop: asks `interrupted` once every
+/// [`CHECK_EVERY`] items, at the last of each run of them, so a loop shorter than that never pays
+/// for a check.
+pub fn due(k: usize, interrupted: Interrupt<'_>) -> bool {
+    k % CHECK_EVERY == CHECK_EVERY - 1 && interrupted()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::sync::atomic::AtomicUsize;
+
+    #[test]
+    fn a_loop_asks_once_every_check_every_items_at_the_last_of_each_run() {
+        let asked = AtomicUsize::new(0);
+        let never_fires = || {
+            asked.fetch_add(1, Ordering::Relaxed);
+            false
+        };
+        assert!((0..3 * CHECK_EVERY).all(|k| !due(k, &never_fires)));
+        assert_eq!(asked.into_inner(), 3, "one look per run of CHECK_EVERY items");
+        let stops: Vec<usize> = (0..3 * CHECK_EVERY + 7).filter(|&k| due(k, &|| true)).collect();
+        assert_eq!(stops, [CHECK_EVERY - 1, 2 * CHECK_EVERY - 1, 3 * CHECK_EVERY - 1]);
+    }
+}

@@ -229,9 +229,6 @@ fn write<const UV: bool>(buf: &mut FaceBuffer, vp: &Viewport, st: &[FixedVertex;
     });
 }
 
-/// How many triangles are rasterised between checks of the caller's interrupt flag.
-const INTERRUPT_CHECK_EVERY: usize = 4096;
-
 /// What every face group of one shot reads.
 struct Shot<'a> {
     local: &'a [Vec3],
@@ -261,7 +258,7 @@ impl FaceGroup {
         }
         let (vf, vs) = (shot.vertex_face, shot.vertex_screen);
         for (k, (t, &id)) in shot.draw.tris.iter().zip(shot.items).enumerate() {
-            if k % INTERRUPT_CHECK_EVERY == INTERRUPT_CHECK_EVERY - 1 && interrupted() {
+            if crate::cancel::due(k, interrupted) {
                 return Err(Interrupted);
             }
             if id == BACKGROUND {

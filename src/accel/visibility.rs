@@ -169,7 +169,7 @@ pub fn buried_elements(mesh: &Mesh, vis: &Visibility, interrupted: &(dyn Fn() ->
         .par_iter()
         .enumerate()
         .map(|(i, e)| {
-            if i % 4096 == 4095 && interrupted() {
+            if crate::cancel::due(i, interrupted) {
                 stop.store(true, std::sync::atomic::Ordering::Relaxed);
             }
             if stop.load(std::sync::atomic::Ordering::Relaxed) {

@@ -14,7 +14,7 @@
 //! stays what the hemicube saw, so a closed room stays closed and no shot creates energy.
 
 use super::hemicube::HemicubeRows;
-use super::{element_factor, is_near, Coverage, PatchShot, Row, RowSource, INTERRUPT_CHECK_EVERY, NEAR_FIELD};
+use super::{element_factor, is_near, Coverage, PatchShot, Row, RowSource, NEAR_FIELD};
 use crate::cancel::{Interrupt, Interrupted};
 use crate::mesh::{ElementId, PatchId};
 use crate::model::Model;
@@ -121,7 +121,7 @@ impl HybridRows {
             .par_iter()
             .enumerate()
             .map(|(k, &j)| {
-                if k % INTERRUPT_CHECK_EVERY == INTERRUPT_CHECK_EVERY - 1 && interrupted() {
+                if crate::cancel::due(k, interrupted) {
                     return Err(Interrupted);
                 }
                 let e = &mesh.elements[j.index()];

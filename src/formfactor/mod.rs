@@ -152,9 +152,6 @@ pub(crate) fn element_factor(vis: &Visibility, e: &Element, c: DVec3, n: DVec3, 
     }
 }
 
-/// How many receivers a loop over elements handles between two interrupt checks.
-pub(crate) const INTERRUPT_CHECK_EVERY: usize = 4096;
-
 /// The centroids of the `n²` triangles of the subdivision of triangle `p` into `n` strips along
 /// each edge: points spread evenly over it, each standing for `1/n²` of its area (the midpoint
 /// rule of the subdivision).
@@ -172,6 +169,48 @@ pub(crate) fn spread_points(p: &[DVec3; 3], n: usize) -> impl Iterator<Item = DV
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::color::{Radiance, Rgb};
+    use crate::mesh::MeshSettings;
+    use crate::scene::{Material, Scene};
+    use glam::Vec3;
+
+    /// Half the side of [`occluded_floor`]'s floor and of its occluder, m, and the occluder's height.
+    pub(crate) const FLOOR_HALF: f32 = 2.0;
+    pub(crate) const OCCLUDER_HALF: f32 = 0.25;
+    pub(crate) const OCCLUDER_HEIGHT: f32 = 1.0;
+
+    /// A square grid of `n × n` quads (two triangles each) of half-side `half`, centred on the z
+    /// axis at height `z`, facing +z.
+    fn grid(s: &mut Scene, material: usize, half: f32, n: u32, z: f32) {
+        let at = |i: u32| -half + 2.0 * half * i as f32 / n as f32;
+        let positions = (0..=n).flat_map(|i| (0..=n).map(move |j| Vec3::new(at(i), at(j), z))).collect();
+        let triangles = (0..n)
+            .flat_map(|i| (0..n).map(move |j| i * (n + 1) + j))
+            .flat_map(|a| [[a, a + n + 1, a + n + 2], [a, a + n + 2, a + 1]])
+            .collect();
+        s.add_surface("grid", material, positions, triangles).expect("in-range indices");
+    }
+
+    /// A 4 m floor of 0.25 m quads facing up at z = 0, under a 0.5 m square facing up at
+    /// [`OCCLUDER_HEIGHT`], both grey and each meshed into its own triangles (there are more of
+    /// them than the element budget, so none is split): a light straight above at twice the
+    /// occluder's height, or the sun overhead, casts a shadow whose edges are element edges, so every
+    /// floor element is wholly lit or wholly in shadow.
+    pub(crate) fn occluded_floor() -> crate::model::Model {
+        let mut s = Scene::new();
+        let grey = s.add_material(Material {
+            source: None,
+            reflectance: Rgb::splat(0.5),
+            emission: Radiance(Rgb::ZERO),
+            double_sided: false,
+            textures: Default::default(),
+        });
+        grid(&mut s, grey, FLOOR_HALF, 16, 0.0);
+        grid(&mut s, grey, OCCLUDER_HALF, 2, OCCLUDER_HEIGHT);
+        let model = crate::model::Model::of(&s, &MeshSettings::new(256));
+        assert_eq!(model.mesh.elements.len(), 2 * 16 * 16 + 2 * 2 * 2, "the input's own triangles");
+        model
+    }
 
     /// The centroids of the `n²` lattice triangles, built from their corners: the `(i, j)` "up"
     /// triangle has barycentric corners `(i, j)`, `(i+1, j)`, `(i, j+1)` (in strips), the "down" one

@@ -7,7 +7,7 @@
 //! rays to it that are clear. A hemicube would alias here: a point light shoots only once, so
 //! nothing averages out.
 
-use super::{Coverage, LightShot, Row, RowSource, INTERRUPT_CHECK_EVERY};
+use super::{Coverage, LightShot, Row, RowSource};
 use crate::cancel::{Interrupt, Interrupted};
 use crate::mesh::ElementId;
 use crate::model::Model;
@@ -56,7 +56,7 @@ impl RowSource<LightShot> for PointLightRows {
         row.clear();
         let mut landed = 0.0f64;
         for (j, e) in mesh.elements.iter().enumerate() {
-            if j % INTERRUPT_CHECK_EVERY == INTERRUPT_CHECK_EVERY - 1 && interrupted() {
+            if crate::cancel::due(j, interrupted) {
                 row.clear();
                 return Err(Interrupted);
             }
@@ -96,7 +96,55 @@ impl RowSource<LightShot> for PointLightRows {
 mod tests {
     use super::*;
     use crate::color::Rgb;
+    use crate::formfactor::tests::{occluded_floor, FLOOR_HALF, OCCLUDER_HALF, OCCLUDER_HEIGHT};
     use crate::scene::Named;
+    use glam::DVec3;
+
+    /// The solid angle of a `2a × 2b` rectangle seen from height `h` above its centre, sr.
+    fn centred_rectangle(a: f64, b: f64, h: f64) -> f64 {
+        4.0 * (a * b / (h * (a * a + b * b + h * h).sqrt())).atan()
+    }
+
+    /// A point light above [`occluded_floor`] at twice the occluder's height: the occluder's shadow
+    /// is the square of twice its side, and every element is wholly lit or wholly in shadow. Each
+    /// lit element gets its solid angle over 4π, each shadowed one nothing (and no entry), and the
+    /// floor as a whole gets its closed form less the shadow's.
+    #[test]
+    fn a_point_light_gives_lit_elements_their_solid_angle_and_shadowed_ones_nothing() {
+        let mut model = occluded_floor();
+        let h = 2.0 * OCCLUDER_HEIGHT;
+        model.lights.points.push(PointLight {
+            node: Named { index: 0, name: None },
+            position: Vec3::new(0.0, 0.0, h),
+            intensity: Rgb::splat(1.0),
+            spot: None,
+        });
+        let mut row = Vec::new();
+        let cov = PointLightRows.fill(&model, &LightShot { light: 0 }, &mut row, &crate::cancel::never).expect("never");
+        let shadow = 2.0 * f64::from(OCCLUDER_HALF);
+        let mut got = vec![0.0; model.mesh.elements.len()];
+        for &(j, w) in &row {
+            assert!(w > 0.0, "element {j:?} has an entry of {w}");
+            got[j.index()] = w;
+        }
+        let (mut floor, mut occluder) = (0.0, 0.0);
+        for (k, e) in model.mesh.elements.iter().enumerate() {
+            let c = e.centroid;
+            let on_floor = c.z < 0.5 * f64::from(OCCLUDER_HEIGHT);
+            let in_shadow = on_floor && c.x.abs() < shadow && c.y.abs() < shadow;
+            let solid =
+                crate::analytic::triangle_solid_angle(DVec3::new(0.0, 0.0, f64::from(h)), model.mesh.polygon(e));
+            let want = if in_shadow { 0.0 } else { solid / (4.0 * PI) };
+            assert!((got[k] - want).abs() <= 1e-12, "element at {c}: {} against {want}", got[k]);
+            *(if on_floor { &mut floor } else { &mut occluder }) += got[k];
+        }
+        let (a, s, h) = (f64::from(FLOOR_HALF), shadow, f64::from(h));
+        let exact_floor = (centred_rectangle(a, a, h) - centred_rectangle(s, s, h)) / (4.0 * PI);
+        let exact_occluder = centred_rectangle(s, s, h) / (4.0 * PI);
+        assert!((floor / exact_floor - 1.0).abs() < 1e-9, "floor {floor} against {exact_floor}");
+        assert!((occluder / exact_occluder - 1.0).abs() < 1e-9, "occluder {occluder} against {exact_occluder}");
+        assert!((cov.elements - (floor + occluder)).abs() < 1e-12 && cov.escaped == 1.0 - cov.elements);
+    }
 
     /// A hard-edged cone of half-angle θ covers `2π (1 − cos θ)`, whichever way it points: the
     /// integral is taken in the cone's own frame.

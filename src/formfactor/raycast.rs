@@ -7,7 +7,7 @@
 //! Slow (a loop over every element per shot): a reference mode, not a default.
 
 use super::hybrid::Replacements;
-use super::{element_factor, is_near, Coverage, PatchShot, Row, RowSource, EYE_LIFT, INTERRUPT_CHECK_EVERY};
+use super::{element_factor, is_near, Coverage, PatchShot, Row, RowSource, EYE_LIFT};
 use crate::analytic::{clip_to_hemisphere, point_to_polygon};
 use crate::cancel::{Interrupt, Interrupted};
 use crate::mesh::ElementId;
@@ -43,7 +43,7 @@ impl RaycastRows {
             })
             .collect();
         for (j, e) in mesh.elements.iter().enumerate() {
-            if j % INTERRUPT_CHECK_EVERY == INTERRUPT_CHECK_EVERY - 1 && interrupted() {
+            if crate::cancel::due(j, interrupted) {
                 return Err(Interrupted);
             }
             if e.patch == shot.patch || accel.is_buried(ElementId(j as u32)) {

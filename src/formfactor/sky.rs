@@ -22,7 +22,7 @@
 //! hemicube of its own before the first shot. The rays give every element its own sky at a fixed
 //! cost per element, and any sky distribution is one weight per ray.
 
-use super::{spread_points, Coverage, Row, RowSource, SkyShot, INTERRUPT_CHECK_EVERY};
+use super::{spread_points, Coverage, Row, RowSource, SkyShot};
 use crate::accel::visibility::hemisphere_directions;
 use crate::cancel::{Interrupt, Interrupted};
 use crate::color::Power;
@@ -102,7 +102,7 @@ impl SkyRows {
             .par_iter()
             .enumerate()
             .map(|(j, e)| {
-                if j % INTERRUPT_CHECK_EVERY == INTERRUPT_CHECK_EVERY - 1 && interrupted() {
+                if crate::cancel::due(j, interrupted) {
                     stop.store(true, Ordering::Relaxed);
                 }
                 let open = sky.open_factor(e.normal);

@@ -17,7 +17,7 @@
 //! than the smallest element's footprint; their cost (`SUN_SAMPLES` rays per lit element, in
 //! parallel) is a small part of a solve (README, "Sun and sky").
 
-use super::{spread_points, Coverage, Row, RowSource, SunShot, INTERRUPT_CHECK_EVERY};
+use super::{spread_points, Coverage, Row, RowSource, SunShot};
 use crate::cancel::{Interrupt, Interrupted};
 use crate::color::Power;
 use crate::mesh::ElementId;
@@ -54,7 +54,7 @@ pub(crate) fn lit_areas(model: &Model, sun: usize, interrupted: Interrupt<'_>) -
         .par_iter()
         .enumerate()
         .map(|(j, e)| {
-            if j % INTERRUPT_CHECK_EVERY == INTERRUPT_CHECK_EVERY - 1 && interrupted() {
+            if crate::cancel::due(j, interrupted) {
                 stop.store(true, Ordering::Relaxed);
             }
             let cos = e.normal.dot(to_sun);
@@ -92,5 +92,37 @@ impl RowSource<SunShot> for SunRows {
         row.extend(lit.iter().enumerate().filter(|(_, &a)| a > 0.0).map(|(j, &a)| (ElementId(j as u32), a / total)));
         self.delivered = model.lights.suns[shot.sun].irradiance.over_area(total);
         Ok(Coverage { elements: 1.0, occluders: 0.0, escaped: 0.0 })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::color::{Irradiance, Rgb};
+    use crate::formfactor::tests::{occluded_floor, OCCLUDER_HALF, OCCLUDER_HEIGHT};
+    use crate::scene::{Named, Sun};
+    use glam::DVec3;
+
+    /// The sun overhead on [`occluded_floor`]: the occluder's shadow is its own square, so each
+    /// floor element outside it presents its whole area and each inside it none, and the scene as
+    /// a whole presents the floor's area (the occluder takes what its shadow loses).
+    #[test]
+    fn the_sun_overhead_lights_what_it_sees_and_shadows_the_rest() {
+        let mut model = occluded_floor();
+        model.lights.suns.push(Sun {
+            node: Named { index: 0, name: None },
+            direction: DVec3::NEG_Z,
+            irradiance: Irradiance(Rgb::splat(1.0)),
+        });
+        let lit = lit_areas(&model, 0, &crate::cancel::never).expect("never");
+        let half = f64::from(OCCLUDER_HALF);
+        for (e, &a) in model.mesh.elements.iter().zip(&lit) {
+            let c = e.centroid;
+            let in_shadow = c.z < 0.5 * f64::from(OCCLUDER_HEIGHT) && c.x.abs() < half && c.y.abs() < half;
+            let want = if in_shadow { 0.0 } else { e.area };
+            assert!((a - want).abs() <= 1e-12 * e.area, "element at {c}: {a} against {want}");
+        }
+        let total: f64 = lit.iter().sum();
+        assert!((total - 16.0).abs() < 1e-9, "{total} m² against the floor's 16");
     }
 }

@@ -472,7 +472,7 @@ fn weld(scene: &Scene, interrupted: Interrupt<'_>) -> Result<Welded, Interrupted
         let mut area = 0.0;
         stats.input_triangles += s.triangles.len();
         for (k, t) in s.triangles.iter().enumerate() {
-            if k % 65536 == 65535 && interrupted() {
+            if crate::cancel::due(k, interrupted) {
                 return Err(Interrupted);
             }
             let p = t.map(|i| s.positions[i as usize]);
