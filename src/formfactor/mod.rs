@@ -179,16 +179,33 @@ mod tests {
     pub(crate) const OCCLUDER_HALF: f32 = 0.25;
     pub(crate) const OCCLUDER_HEIGHT: f32 = 1.0;
 
-    /// A square grid of `n × n` quads (two triangles each) of half-side `half`, centred on the z
-    /// axis at height `z`, facing +z.
-    fn grid(s: &mut Scene, material: usize, half: f32, n: u32, z: f32) {
-        let at = |i: u32| -half + 2.0 * half * i as f32 / n as f32;
-        let positions = (0..=n).flat_map(|i| (0..=n).map(move |j| Vec3::new(at(i), at(j), z))).collect();
-        let triangles = (0..n)
-            .flat_map(|i| (0..n).map(move |j| i * (n + 1) + j))
-            .flat_map(|a| [[a, a + n + 1, a + n + 2], [a, a + n + 2, a + 1]])
+    /// A grid of `nu × nv` quads (two triangles each) spanning `o + [0, 1] u + [0, 1] v`, facing
+    /// `u × v`.
+    pub(crate) fn grid(s: &mut Scene, material: usize, o: Vec3, (u, nu): (Vec3, u32), (v, nv): (Vec3, u32)) {
+        let at = |i: u32, j: u32| o + u * (i as f32 / nu as f32) + v * (j as f32 / nv as f32);
+        let positions = (0..=nu).flat_map(|i| (0..=nv).map(move |j| at(i, j))).collect();
+        let triangles = (0..nu)
+            .flat_map(|i| (0..nv).map(move |j| i * (nv + 1) + j))
+            .flat_map(|a| [[a, a + nv + 1, a + nv + 2], [a, a + nv + 2, a + 1]])
             .collect();
         s.add_surface("grid", material, positions, triangles).expect("in-range indices");
+    }
+
+    /// A grey material, ρ = 0.5.
+    pub(crate) fn grey(s: &mut Scene) -> usize {
+        s.add_material(Material {
+            source: None,
+            reflectance: Rgb::splat(0.5),
+            emission: Radiance(Rgb::ZERO),
+            double_sided: false,
+            textures: Default::default(),
+        })
+    }
+
+    /// A square of half-side `half` centred on the z axis at height `z`, facing +z, in `n × n` quads.
+    fn square(s: &mut Scene, material: usize, half: f32, n: u32, z: f32) {
+        let side = 2.0 * half;
+        grid(s, material, Vec3::new(-half, -half, z), (Vec3::X * side, n), (Vec3::Y * side, n));
     }
 
     /// A 4 m floor of 0.25 m quads facing up at z = 0, under a 0.5 m square facing up at
@@ -198,15 +215,9 @@ mod tests {
     /// floor element is wholly lit or wholly in shadow.
     pub(crate) fn occluded_floor() -> crate::model::Model {
         let mut s = Scene::new();
-        let grey = s.add_material(Material {
-            source: None,
-            reflectance: Rgb::splat(0.5),
-            emission: Radiance(Rgb::ZERO),
-            double_sided: false,
-            textures: Default::default(),
-        });
-        grid(&mut s, grey, FLOOR_HALF, 16, 0.0);
-        grid(&mut s, grey, OCCLUDER_HALF, 2, OCCLUDER_HEIGHT);
+        let grey = grey(&mut s);
+        square(&mut s, grey, FLOOR_HALF, 16, 0.0);
+        square(&mut s, grey, OCCLUDER_HALF, 2, OCCLUDER_HEIGHT);
         let model = crate::model::Model::of(&s, &MeshSettings::new(256));
         assert_eq!(model.mesh.elements.len(), 2 * 16 * 16 + 2 * 2 * 2, "the input's own triangles");
         model

@@ -172,3 +172,61 @@ impl RowSource<SkyShot> for SkyRows {
         Ok(Coverage { elements: 1.0, occluders: 0.0, escaped: 0.0 })
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::analytic::point_to_polygon;
+    use crate::color::Radiance;
+    use crate::formfactor::tests::{grey, grid};
+    use crate::mesh::MeshSettings;
+    use crate::scene::Scene;
+    use glam::Vec3;
+    use std::collections::BTreeMap;
+    use std::f64::consts::PI;
+
+    /// A 4 m × 2 m floor of 0.25 m quads facing up from the foot of a 1 m wall (44 m long, its
+    /// middle behind the floor) that faces it, under a uniform sky. Element `j` sees
+    /// `π (1 − F_j,wall)` of it, `F_j,wall` its mean point-to-wall factor (exact at each point,
+    /// averaged over 64 points). The rays' estimate is unbiased, and since each element turns its
+    /// spiral by its own angle, the errors of the elements along a line parallel to the wall (which
+    /// all see the same wall) do not line up: their mean is well below a single element's error.
+    #[test]
+    fn the_sky_seen_past_a_wall_is_unbiased_and_its_errors_do_not_line_up() {
+        let mut s = Scene::new();
+        let m = grey(&mut s);
+        grid(&mut s, m, Vec3::ZERO, (Vec3::X * 4.0, 16), (Vec3::Y * 2.0, 8));
+        let (wall_o, wall_u, wall_v) = (Vec3::new(-20.0, 0.0, 0.0), Vec3::Z, Vec3::X * 44.0);
+        grid(&mut s, m, wall_o, (wall_u, 1), (wall_v, 1));
+        let mut model = crate::model::Model::of(&s, &MeshSettings::new(128));
+        assert_eq!(model.mesh.elements.len(), 2 * 16 * 8 + 2, "the input's own triangles");
+        let sky = Sky::Uniform(Radiance(crate::color::Rgb::ONE));
+        model.lights.sky = Some(sky);
+        let factors = SkyRows::default().sky_factors(&model, &sky, &crate::cancel::never).expect("never");
+        let wall: Vec<DVec3> =
+            [wall_o, wall_o + wall_u, wall_o + wall_u + wall_v, wall_o + wall_v].map(|p| p.as_dvec3()).to_vec();
+        // Per line of centroids parallel to the wall: the errors of its elements.
+        let mut lines: BTreeMap<i64, Vec<f64>> = BTreeMap::new();
+        for (e, &f) in model.mesh.elements.iter().zip(&factors) {
+            if e.normal.z < 0.5 {
+                continue;
+            }
+            let points: Vec<DVec3> = spread_points(&model.mesh.polygon(e), 8).collect();
+            let to_wall =
+                points.iter().map(|&p| point_to_polygon(p, e.normal, &wall)).sum::<f64>() / points.len() as f64;
+            let exact = PI * (1.0 - to_wall);
+            lines.entry((e.centroid.y * 1e6).round() as i64).or_default().push(f / exact - 1.0);
+        }
+        let all: Vec<f64> = lines.values().flatten().copied().collect();
+        let rms = |v: &[f64]| (v.iter().map(|x| x * x).sum::<f64>() / v.len() as f64).sqrt();
+        let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
+        let line_means: Vec<f64> = lines.values().map(|v| mean(v)).collect();
+        let (bias, element_rms, line_rms) = (mean(&all), rms(&all), rms(&line_means));
+        // Measured: bias 1.2e-3, element RMS 8.0e-3, line-mean RMS 3.0e-3 (the same spiral for every
+        // element: 5.6e-3, 1.2e-2 and 1.2e-2, the lines no better than one element).
+        assert_eq!(lines.len(), 16);
+        assert!(bias.abs() < 2.5e-3, "bias {bias}");
+        assert!(element_rms < 1.6e-2, "element RMS {element_rms}");
+        assert!(line_rms < 0.6 * element_rms, "line-mean RMS {line_rms} against {element_rms} per element");
+    }
+}
