@@ -186,7 +186,8 @@ mod tests {
     use std::f64::consts::PI;
 
     /// A 4 m × 2 m floor of 0.25 m quads facing up from the foot of a 1 m wall (44 m long, its
-    /// middle behind the floor) that faces it, under a uniform sky. Element `j` sees
+    /// middle behind the floor) that faces it, and a small plate just under the floor facing it (no
+    /// sky there), under a uniform sky. The row leaves that plate out. Floor element `j` sees
     /// `π (1 − F_j,wall)` of it, `F_j,wall` its mean point-to-wall factor (exact at each point,
     /// averaged over 64 points). The rays' estimate is unbiased, and since each element turns its
     /// spiral by its own angle, the errors of the elements along a line parallel to the wall (which
@@ -198,17 +199,32 @@ mod tests {
         grid(&mut s, m, Vec3::ZERO, (Vec3::X * 4.0, 16), (Vec3::Y * 2.0, 8));
         let (wall_o, wall_u, wall_v) = (Vec3::new(-20.0, 0.0, 0.0), Vec3::Z, Vec3::X * 44.0);
         grid(&mut s, m, wall_o, (wall_u, 1), (wall_v, 1));
+        // Just under the floor, facing it: no sky at all.
+        grid(&mut s, m, Vec3::new(1.875, 0.875, -0.02), (Vec3::X * 0.25, 1), (Vec3::Y * 0.25, 1));
         let mut model = crate::model::Model::of(&s, &MeshSettings::new(128));
-        assert_eq!(model.mesh.elements.len(), 2 * 16 * 8 + 2, "the input's own triangles");
+        assert_eq!(model.mesh.elements.len(), 2 * 16 * 8 + 2 + 2, "the input's own triangles");
         let sky = Sky::Uniform(Radiance(crate::color::Rgb::ONE));
         model.lights.sky = Some(sky);
         let factors = SkyRows::default().sky_factors(&model, &sky, &crate::cancel::never).expect("never");
+        // The row hands each element that sees the sky its share of what the sky delivers, and
+        // has no entry for the rest.
+        let mut row = Vec::new();
+        let cov = SkyRows::default().fill(&model, &SkyShot, &mut row, &crate::cancel::never).expect("never");
+        assert_eq!((cov.elements, cov.escaped), (1.0, 0.0));
+        let total: f64 = factors.iter().zip(&model.mesh.elements).map(|(f, e)| f * e.area).sum();
+        let seeing: Vec<usize> = (0..factors.len()).filter(|&j| factors[j] > 0.0).collect();
+        assert_eq!(seeing.len(), factors.len() - 2, "all but the two under the floor see the sky");
+        assert_eq!(row.iter().map(|&(j, _)| j.index()).collect::<Vec<_>>(), seeing);
+        for &(j, w) in &row {
+            let want = factors[j.index()] * model.mesh.elements[j.index()].area / total;
+            assert!((w - want).abs() <= 1e-15, "element {j:?}: {w} against {want}");
+        }
         let wall: Vec<DVec3> =
             [wall_o, wall_o + wall_u, wall_o + wall_u + wall_v, wall_o + wall_v].map(|p| p.as_dvec3()).to_vec();
         // Per line of centroids parallel to the wall: the errors of its elements.
         let mut lines: BTreeMap<i64, Vec<f64>> = BTreeMap::new();
         for (e, &f) in model.mesh.elements.iter().zip(&factors) {
-            if e.normal.z < 0.5 {
+            if e.normal.z < 0.5 || e.centroid.z < 0.0 {
                 continue;
             }
             let points: Vec<DVec3> = spread_points(&model.mesh.polygon(e), 8).collect();
