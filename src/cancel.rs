@@ -36,9 +36,8 @@ pub fn never() -> bool {
     false
 }
 
-/// How many items a long loop handles between two looks at its interrupt check: often enough
-/// that the slowest per-item work in the crate (a receiver's exact near-field factors) answers
-/// within a fraction of a second, rarely enough that a check reading the clock costs nothing.
+/// How many items a long loop handles between two looks at its interrupt check. A look may read
+/// the clock (a time limit), so it is not taken for every item.
 pub const CHECK_EVERY: usize = 4096;
 
 /// Whether a loop at item `k` (counting from 0) must stop: asks `interrupted` once every
