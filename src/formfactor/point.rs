@@ -100,28 +100,36 @@ mod tests {
     use crate::scene::Named;
     use glam::DVec3;
 
-    /// The solid angle of a `2a × 2b` rectangle seen from height `h` above its centre, sr.
-    fn centred_rectangle(a: f64, b: f64, h: f64) -> f64 {
-        4.0 * (a * b / (h * (a * a + b * b + h * h).sqrt())).atan()
+    /// The solid angle of the rectangle `[x0, x1] × [y0, y1]` at depth `h` below a point, the
+    /// coordinates taken from the foot of the perpendicular, sr: the signed sum over its corners of
+    /// `C(a, b) = atan(ab / (h √(a² + b² + h²)))`, the solid angle of `[0, a] × [0, b]`.
+    fn rectangle(x: [f64; 2], y: [f64; 2], h: f64) -> f64 {
+        let c = |a: f64, b: f64| (a * b / (h * (a * a + b * b + h * h).sqrt())).atan();
+        c(x[1], y[1]) - c(x[0], y[1]) - c(x[1], y[0]) + c(x[0], y[0])
     }
 
-    /// A point light above [`occluded_floor`] at twice the occluder's height: the occluder's shadow
-    /// is the square of twice its side, and every element is wholly lit or wholly in shadow. Each
-    /// lit element gets its solid angle over 4π, each shadowed one nothing (and no entry), and the
-    /// floor as a whole gets its closed form less the shadow's.
+    /// A point light above [`occluded_floor`] at twice the occluder's height and off its axis by
+    /// a quarter and a half of a metre: the occluder's shadow is its square scaled by 2 from the
+    /// light's foot, whose edges are element edges, so every element is wholly lit or wholly in
+    /// shadow. Each lit element gets its solid angle over 4π, each shadowed one nothing (and no
+    /// entry), and the floor as a whole gets its closed form less the shadow's.
     #[test]
     fn a_point_light_gives_lit_elements_their_solid_angle_and_shadowed_ones_nothing() {
         let mut model = occluded_floor();
-        let h = 2.0 * OCCLUDER_HEIGHT;
+        let h = 2.0 * f64::from(OCCLUDER_HEIGHT);
+        let light = DVec3::new(0.25, -0.5, h);
         model.lights.points.push(PointLight {
             node: Named { index: 0, name: None },
-            position: Vec3::new(0.0, 0.0, h),
+            position: light.as_vec3(),
             intensity: Rgb::splat(1.0),
             spot: None,
         });
         let mut row = Vec::new();
         let cov = PointLightRows.fill(&model, &LightShot { light: 0 }, &mut row, &crate::cancel::never).expect("never");
-        let shadow = 2.0 * f64::from(OCCLUDER_HALF);
+        let (f, o) = (f64::from(FLOOR_HALF), f64::from(OCCLUDER_HALF));
+        // The shadow: each point q of the occluder seen from the light lands at 2q − light.
+        let shadow_x = [-2.0 * o - light.x, 2.0 * o - light.x];
+        let shadow_y = [-2.0 * o - light.y, 2.0 * o - light.y];
         let mut got = vec![0.0; model.mesh.elements.len()];
         for &(j, w) in &row {
             assert!(w > 0.0, "element {j:?} has an entry of {w}");
@@ -131,16 +139,19 @@ mod tests {
         for (k, e) in model.mesh.elements.iter().enumerate() {
             let c = e.centroid;
             let on_floor = c.z < 0.5 * f64::from(OCCLUDER_HEIGHT);
-            let in_shadow = on_floor && c.x.abs() < shadow && c.y.abs() < shadow;
-            let solid =
-                crate::analytic::triangle_solid_angle(DVec3::new(0.0, 0.0, f64::from(h)), model.mesh.polygon(e));
+            let inside = |r: [f64; 2], v: f64| r[0] < v && v < r[1];
+            let in_shadow = on_floor && inside(shadow_x, c.x) && inside(shadow_y, c.y);
+            let solid = crate::analytic::triangle_solid_angle(light, model.mesh.polygon(e));
             let want = if in_shadow { 0.0 } else { solid / (4.0 * PI) };
             assert!((got[k] - want).abs() <= 1e-12, "element at {c}: {} against {want}", got[k]);
             *(if on_floor { &mut floor } else { &mut occluder }) += got[k];
         }
-        let (a, s, h) = (f64::from(FLOOR_HALF), shadow, f64::from(h));
-        let exact_floor = (centred_rectangle(a, a, h) - centred_rectangle(s, s, h)) / (4.0 * PI);
-        let exact_occluder = centred_rectangle(s, s, h) / (4.0 * PI);
+        // Each rectangle from the light's foot.
+        let foot = |r: [f64; 2], at: f64| [r[0] - at, r[1] - at];
+        let shadow = rectangle(foot(shadow_x, light.x), foot(shadow_y, light.y), h);
+        let exact_floor = (rectangle(foot([-f, f], light.x), foot([-f, f], light.y), h) - shadow) / (4.0 * PI);
+        let occluder_depth = h - f64::from(OCCLUDER_HEIGHT);
+        let exact_occluder = rectangle(foot([-o, o], light.x), foot([-o, o], light.y), occluder_depth) / (4.0 * PI);
         assert!((floor / exact_floor - 1.0).abs() < 1e-9, "floor {floor} against {exact_floor}");
         assert!((occluder / exact_occluder - 1.0).abs() < 1e-9, "occluder {occluder} against {exact_occluder}");
         assert!((cov.elements - (floor + occluder)).abs() < 1e-12 && cov.escaped == 1.0 - cov.elements);
