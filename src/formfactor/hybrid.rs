@@ -30,8 +30,8 @@ pub const NEAR_CACHE_ENTRIES: usize = 8 << 20;
 /// the clusters of input triangles that shoot for a scene of more triangles than the element
 /// budget ([`crate::mesh`]), where the elements are the input's own and too many to refine anyway.
 /// A refined mesh's patches hold about the `patch_elements` setting, at most
-/// [`crate::settings::MAX_PATCH_ELEMENTS`] (a few more where conformity splits further): the cap
-/// leaves them twice that.
+/// [`crate::settings::MAX_PATCH_ELEMENTS`] (more where conformity splits further): the cap leaves
+/// them twice that, and a test holds every patch of a refined mesh under it.
 pub const NEAR_FIELD_MEMBERS: usize = 2 * crate::settings::MAX_PATCH_ELEMENTS;
 
 /// The near field of one patch: its near receivers `(j, at)` in grid order, and for each receiver
@@ -201,5 +201,25 @@ impl RowSource<PatchShot<'_>> for HybridRows {
             row.iter_mut().for_each(|e| e.1 *= scale);
         }
         Ok(cov)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::mesh::MeshSettings;
+    use crate::settings::MAX_PATCH_ELEMENTS;
+
+    /// The cap leaves out only the patches of unrefined input: every patch of a refined mesh, at
+    /// the most elements per patch the settings allow, gets its near field.
+    #[test]
+    fn every_patch_of_a_refined_mesh_has_its_near_field() {
+        let scene = crate::scene::default_scene();
+        for budget in [2_000, 16_000] {
+            let settings = MeshSettings { elements_per_patch: MAX_PATCH_ELEMENTS, ..MeshSettings::new(budget) };
+            let model = Model::of(&scene, &settings);
+            let most = model.mesh.patches.iter().map(|p| p.count as usize).max().unwrap_or(0);
+            assert!(most <= NEAR_FIELD_MEMBERS, "budget {budget}: a patch of {most} elements");
+        }
     }
 }
