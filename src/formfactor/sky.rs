@@ -63,6 +63,15 @@ fn turn(j: usize) -> f64 {
     (j as f64 * GOLDEN).fract() * std::f64::consts::TAU
 }
 
+/// The tangents `(t_x, t_y)` element `j`'s spiral is laid out in about its unit normal `n`: a
+/// right-handed orthonormal frame with `n`, turned by [`turn`]`(j)` from `n`'s own, so the
+/// directions keep their cosine distribution.
+fn tangents(n: DVec3, j: usize) -> (DVec3, DVec3) {
+    let (ux, uy) = n.any_orthonormal_pair();
+    let (sin, cos) = turn(j).sin_cos();
+    (ux * cos + uy * sin, uy * cos - ux * sin)
+}
+
 /// The sky row source; keeps the power its last row delivers.
 pub struct SkyRows {
     /// Cosine-distributed directions about +z.
@@ -109,9 +118,7 @@ impl SkyRows {
                 if open <= 0.0 || accel.is_buried(ElementId(j as u32)) || stop.load(Ordering::Relaxed) {
                     return 0.0;
                 }
-                let (ux, uy) = e.normal.any_orthonormal_pair();
-                let (sin, cos) = turn(j).sin_cos();
-                let (tx, ty) = (ux * cos + uy * sin, uy * cos - ux * sin);
+                let (tx, ty) = tangents(e.normal, j);
                 let origins: Vec<DVec3> = spread_points(&mesh.polygon(e), SKY_STRIPS).collect();
                 let (mut seen, mut all) = (0.0, 0.0);
                 for (k, d) in directions.iter().enumerate() {
@@ -184,6 +191,23 @@ mod tests {
     use glam::Vec3;
     use std::collections::BTreeMap;
     use std::f64::consts::PI;
+
+    #[test]
+    fn each_element_s_tangents_are_an_orthonormal_frame_turned_by_its_own_angle() {
+        for n in [DVec3::Z, DVec3::NEG_Y, DVec3::new(0.48, -0.6, 0.64)] {
+            let (x0, _) = tangents(n, 0);
+            for j in [0, 1, 2, 7, 1000] {
+                let (tx, ty) = tangents(n, j);
+                for (a, b, want) in [(tx, tx, 1.0), (ty, ty, 1.0), (tx, ty, 0.0), (tx, n, 0.0), (ty, n, 0.0)] {
+                    assert!((a.dot(b) - want).abs() < 1e-12, "n {n}, j {j}: {a}·{b}");
+                }
+                assert!((tx.cross(ty) - n).length() < 1e-12, "n {n}, j {j}: right-handed");
+                let turned = x0.dot(tx).clamp(-1.0, 1.0).acos();
+                let want = turn(j).min(std::f64::consts::TAU - turn(j));
+                assert!((turned - want).abs() < 1e-6, "n {n}, j {j}: turned {turned} against {want}");
+            }
+        }
+    }
 
     /// A 4 m × 2 m floor of 0.25 m quads facing up from the foot of a 1 m wall (44 m long, its
     /// middle behind the floor) that faces it, and a small plate just under the floor facing it (no
