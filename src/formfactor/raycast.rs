@@ -100,3 +100,79 @@ impl RowSource<PatchShot<'_>> for RaycastRows {
         Ok(Coverage { elements, occluders: 0.0, escaped: 1.0 - elements })
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::formfactor::spread_points;
+    use crate::formfactor::tests::{grey, grid};
+    use crate::formfactor::Resolution;
+    use crate::mesh::{MeshSettings, PatchId};
+    use crate::scene::Scene;
+    use glam::Vec3;
+
+    /// A unit floor facing up, a unit ceiling 1 m above it facing down and a unit wall standing on
+    /// the floor's edge x = 0 facing +x, each of 8 × 8 quads kept as they are (more triangles than
+    /// the element budget). One shot from the floor patch by the middle of the wall's foot: the
+    /// ceiling is all far, and gets the factor from the lifted eye to it (the sum of its elements'
+    /// polygons); the wall is mostly near, and gets the patch's factor to it, here by quadrature
+    /// over the patch of exact point factors.
+    #[test]
+    fn far_receivers_get_the_eye_s_factor_and_near_ones_the_patch_s() {
+        let mut s = Scene::new();
+        let m = grey(&mut s);
+        grid(&mut s, m, Vec3::ZERO, (Vec3::X, 8), (Vec3::Y, 8));
+        grid(&mut s, m, Vec3::Z, (Vec3::Y, 8), (Vec3::X, 8));
+        grid(&mut s, m, Vec3::ZERO, (Vec3::Y, 8), (Vec3::Z, 8));
+        let model = Model::of(&s, &MeshSettings { elements_per_patch: 4, ..MeshSettings::new(256) });
+        let mesh = &model.mesh;
+        assert_eq!(mesh.elements.len(), 3 * 128, "the input's own triangles");
+        let foot = DVec3::new(0.0, 0.5, 0.0);
+        let nearest = (0..mesh.elements.len())
+            .filter(|&j| mesh.elements[j].normal.z > 0.5)
+            .min_by(|&a, &b| {
+                let d = |j: usize| (mesh.elements[j].centroid - foot).length();
+                d(a).total_cmp(&d(b))
+            })
+            .expect("floor elements");
+        let p = mesh.elements[nearest].patch;
+        let patch = &mesh.patches[p.index()];
+        let size_p = patch.area.sqrt();
+        assert!(size_p < 0.4, "the ceiling is beyond the patch's near field: size {size_p}");
+        let ones = vec![1.0; patch.count as usize];
+        let shot = PatchShot {
+            patch: p,
+            point: patch.centroid,
+            normal: patch.normal,
+            turn: 0.0,
+            resolution: Resolution::Full,
+            member_radiosity: &ones,
+            member_power: patch.area,
+        };
+        let mut row = Vec::new();
+        let cov = RaycastRows::new(&model).fill(&model, &shot, &mut row, &crate::cancel::never).expect("never");
+        let total_on = |facing: DVec3| -> f64 {
+            row.iter().filter(|&&(j, _)| mesh.elements[j.index()].normal.dot(facing) > 0.5).map(|e| e.1).sum()
+        };
+        let (ceiling, wall) = (total_on(DVec3::NEG_Z), total_on(DVec3::X));
+        assert!((cov.elements - row.iter().map(|e| e.1).sum::<f64>()).abs() < 1e-12);
+        assert!((cov.elements - ceiling - wall).abs() < 1e-12, "nothing lands on the floor");
+        let eye = patch.centroid + patch.normal * (EYE_LIFT * size_p);
+        let square = |o: DVec3, u: DVec3, v: DVec3| [o, o + u, o + u + v, o + v];
+        let from_eye = point_to_polygon(eye, patch.normal, &square(DVec3::Z, DVec3::X, DVec3::Y));
+        assert!((ceiling / from_eye - 1.0).abs() < 1e-9, "ceiling {ceiling} against {from_eye}");
+        let wall_polygon = square(DVec3::ZERO, DVec3::Y, DVec3::Z);
+        let (mut sum, mut area) = (0.0, 0.0);
+        for &e in mesh.patch_members(PatchId(p.0)) {
+            let el = &mesh.elements[e as usize];
+            let points: Vec<DVec3> = spread_points(&mesh.polygon(el), 16).collect();
+            let mean = points.iter().map(|&x| point_to_polygon(x, el.normal, &wall_polygon)).sum::<f64>()
+                / points.len() as f64;
+            sum += mean * el.area;
+            area += el.area;
+        }
+        let exact = sum / area;
+        // Measured: +0.13 % (each near receiver's factor is taken from its centroid).
+        assert!((wall / exact - 1.0).abs() < 3e-3, "wall {wall} against {exact}");
+    }
+}
