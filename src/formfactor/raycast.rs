@@ -175,4 +175,37 @@ mod tests {
         // Measured: +0.13 % (each near receiver's factor is taken from its centroid).
         assert!((wall / exact - 1.0).abs() < 3e-3, "wall {wall} against {exact}");
     }
+
+    /// Two copies of a 4 m ceiling 1 m above a floor patch (a duplicated triangle soup) would each
+    /// take most of its shot: the row still hands out no more than the shot, split evenly.
+    #[test]
+    fn a_row_never_lands_more_than_the_shot() {
+        let mut s = Scene::new();
+        let m = grey(&mut s);
+        grid(&mut s, m, Vec3::new(-0.5, -0.5, 0.0), (Vec3::X, 8), (Vec3::Y, 8));
+        for _ in 0..2 {
+            grid(&mut s, m, Vec3::new(-2.0, -2.0, 1.0), (Vec3::Y * 4.0, 1), (Vec3::X * 4.0, 1));
+        }
+        let model = Model::of(&s, &MeshSettings { elements_per_patch: 4, ..MeshSettings::new(64) });
+        let mesh = &model.mesh;
+        assert_eq!(mesh.elements.len(), 128 + 2 * 2, "the input's own triangles");
+        let p = mesh.elements[0].patch;
+        let patch = &mesh.patches[p.index()];
+        let ones = vec![1.0; patch.count as usize];
+        let shot = PatchShot {
+            patch: p,
+            point: patch.centroid,
+            normal: patch.normal,
+            turn: 0.0,
+            resolution: Resolution::Full,
+            member_radiosity: &ones,
+            member_power: patch.area,
+        };
+        let mut row = Vec::new();
+        let cov = RaycastRows::new(&model).fill(&model, &shot, &mut row, &crate::cancel::never).expect("never");
+        let share = |copy: usize| -> f64 { row.iter().filter(|e| e.0.index() / 2 == 64 + copy).map(|e| e.1).sum() };
+        let total: f64 = row.iter().map(|e| e.1).sum();
+        assert!((total - 1.0).abs() < 1e-12 && cov.elements == 1.0 && cov.escaped == 0.0, "{total}, {cov:?}");
+        assert!((share(0) - 0.5).abs() < 1e-9 && (share(1) - 0.5).abs() < 1e-9, "{} and {}", share(0), share(1));
+    }
 }
