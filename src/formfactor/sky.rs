@@ -213,11 +213,12 @@ mod tests {
     /// middle behind the floor) that faces it, and a small plate just under the floor facing it (no
     /// sky there), under a uniform sky. The row leaves that plate out. Floor element `j` sees
     /// `π (1 − F_j,wall)` of it, `F_j,wall` its mean point-to-wall factor (exact at each point,
-    /// averaged over 64 points). The rays' estimate is unbiased, and since each element turns its
-    /// spiral by its own angle, the errors of the elements along a line parallel to the wall (which
-    /// all see the same wall) do not line up: their mean is well below a single element's error.
+    /// averaged over 64 points). The rays' mean error over the floor is small, and since each
+    /// element turns its spiral by its own angle, the errors of the elements along a line parallel
+    /// to the wall (which all see the same wall) do not line up: their mean is well below a single
+    /// element's error.
     #[test]
-    fn the_sky_seen_past_a_wall_is_unbiased_and_its_errors_do_not_line_up() {
+    fn the_sky_seen_past_a_wall_is_close_on_average_and_its_errors_do_not_line_up() {
         let mut s = Scene::new();
         let m = grey(&mut s);
         grid(&mut s, m, Vec3::ZERO, (Vec3::X * 4.0, 16), (Vec3::Y * 2.0, 8));
