@@ -111,6 +111,20 @@ mod tests {
     use crate::scene::Scene;
     use glam::Vec3;
 
+    /// A shot of patch `p` lit evenly (`ones`, one per member), from its centroid.
+    fn from_centre<'a>(model: &Model, p: PatchId, ones: &'a [f64]) -> PatchShot<'a> {
+        let patch = &model.mesh.patches[p.index()];
+        PatchShot {
+            patch: p,
+            point: patch.centroid,
+            normal: patch.normal,
+            turn: 0.0,
+            resolution: Resolution::Full,
+            member_radiosity: ones,
+            member_power: patch.area,
+        }
+    }
+
     /// A unit floor facing up, a unit ceiling 1 m above it facing down and a unit wall standing on
     /// the floor's edge x = 0 facing +x, each of 8 × 8 quads kept as they are (more triangles than
     /// the element budget). One shot from the floor patch by the middle of the wall's foot: the
@@ -140,15 +154,7 @@ mod tests {
         let size_p = patch.area.sqrt();
         assert!(size_p < 0.4, "the ceiling is beyond the patch's near field: size {size_p}");
         let ones = vec![1.0; patch.count as usize];
-        let shot = PatchShot {
-            patch: p,
-            point: patch.centroid,
-            normal: patch.normal,
-            turn: 0.0,
-            resolution: Resolution::Full,
-            member_radiosity: &ones,
-            member_power: patch.area,
-        };
+        let shot = from_centre(&model, p, &ones);
         let mut row = Vec::new();
         let cov = RaycastRows::new(&model).fill(&model, &shot, &mut row, &crate::cancel::never).expect("never");
         let total_on = |facing: DVec3| -> f64 {
@@ -192,15 +198,7 @@ mod tests {
         let p = mesh.elements[0].patch;
         let patch = &mesh.patches[p.index()];
         let ones = vec![1.0; patch.count as usize];
-        let shot = PatchShot {
-            patch: p,
-            point: patch.centroid,
-            normal: patch.normal,
-            turn: 0.0,
-            resolution: Resolution::Full,
-            member_radiosity: &ones,
-            member_power: patch.area,
-        };
+        let shot = from_centre(&model, p, &ones);
         let mut row = Vec::new();
         let cov = RaycastRows::new(&model).fill(&model, &shot, &mut row, &crate::cancel::never).expect("never");
         let share = |copy: usize| -> f64 { row.iter().filter(|e| e.0.index() / 2 == 64 + copy).map(|e| e.1).sum() };
