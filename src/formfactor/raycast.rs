@@ -169,7 +169,7 @@ mod tests {
         assert!((ceiling / from_eye - 1.0).abs() < 1e-9, "ceiling {ceiling} against {from_eye}");
         let wall_polygon = square(DVec3::ZERO, DVec3::Y, DVec3::Z);
         let (mut sum, mut area) = (0.0, 0.0);
-        for &e in mesh.patch_members(PatchId(p.0)) {
+        for &e in mesh.patch_members(p) {
             let el = &mesh.elements[e as usize];
             let points: Vec<DVec3> = spread_points(&mesh.polygon(el), 16).collect();
             let mean = points.iter().map(|&x| point_to_polygon(x, el.normal, &wall_polygon)).sum::<f64>()
