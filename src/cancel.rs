@@ -42,7 +42,8 @@ pub const CHECK_EVERY: usize = 4096;
 
 /// Whether a loop at item `k` (counting from 0) must stop: asks `interrupted` once every
 /// [`CHECK_EVERY`] items, at the last of each run of them, so a loop shorter than that never pays
-/// for a check.
+/// for a check. Inlined: the rasteriser's loop over triangles takes it once per triangle.
+#[inline]
 pub fn due(k: usize, interrupted: Interrupt<'_>) -> bool {
     k % CHECK_EVERY == CHECK_EVERY - 1 && interrupted()
 }
