@@ -210,9 +210,9 @@ mod tests {
 
     /// A 4 m floor of 0.25 m quads facing up at z = 0, under a 0.5 m square facing up at
     /// [`OCCLUDER_HEIGHT`], both grey and each meshed into its own triangles (there are more of
-    /// them than the element budget, so none is split): a light straight above at twice the
-    /// occluder's height, or the sun overhead, casts a shadow whose edges are element edges, so every
-    /// floor element is wholly lit or wholly in shadow.
+    /// them than the element budget, so none is split): a point light at twice the occluder's
+    /// height above a corner of the floor's grid, or the sun overhead, casts a shadow whose edges
+    /// are element edges, so every floor element is wholly lit or wholly in shadow.
     pub(crate) fn occluded_floor() -> crate::model::Model {
         let mut s = Scene::new();
         let grey = grey(&mut s);

@@ -99,7 +99,7 @@ impl RowSource<SunShot> for SunRows {
 mod tests {
     use super::*;
     use crate::color::{Irradiance, Rgb};
-    use crate::formfactor::tests::{occluded_floor, OCCLUDER_HALF, OCCLUDER_HEIGHT};
+    use crate::formfactor::tests::{occluded_floor, FLOOR_HALF, OCCLUDER_HALF, OCCLUDER_HEIGHT};
     use crate::scene::{Named, Sun};
     use glam::DVec3;
 
@@ -123,6 +123,7 @@ mod tests {
             assert!((a - want).abs() <= 1e-12 * e.area, "element at {c}: {a} against {want}");
         }
         let total: f64 = lit.iter().sum();
-        assert!((total - 16.0).abs() < 1e-9, "{total} m² against the floor's 16");
+        let floor = (2.0 * f64::from(FLOOR_HALF)).powi(2);
+        assert!((total - floor).abs() < 1e-9, "{total} m² against the floor's {floor}");
     }
 }
