@@ -778,6 +778,22 @@ mod tests {
         assert!(seen.iter().all(|&s| s > 1e-3), "each share is met: {seen:?}");
     }
 
+    /// Past [`MAX_DOUBLE`] a shot asked for at twice the resolution is drawn at the hemicube's own:
+    /// no finer buffers are made, and the row is the full resolution's.
+    #[test]
+    fn double_resolution_stops_at_its_cap() {
+        let mesh = cornell_mesh(500);
+        let draw = DrawList::build(&mesh);
+        let n = mesh.elements.len();
+        for (r, fine) in [(MAX_DOUBLE / 2, true), (MAX_DOUBLE / 2 + 2, false)] {
+            let mut h = Hemicube::new(r, n);
+            let (_, full) = shoot(&mut h, &mesh, &draw, n / 2, Resolution::Full);
+            let (_, double) = shoot(&mut h, &mesh, &draw, n / 2, Resolution::Double);
+            assert_eq!(h.fine.is_some(), fine, "R = {r}");
+            assert_eq!(double == full, !fine, "R = {r}");
+        }
+    }
+
     #[test]
     fn interruption_is_honoured() {
         let verts = vec![Vec3::new(0.0, 0.0, 1.0); 3];

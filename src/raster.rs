@@ -410,6 +410,38 @@ mod tests {
         });
     }
 
+    /// Outside means every vertex strictly outside one plane; a vertex on a plane is held by it.
+    #[test]
+    fn classify_names_the_planes_a_triangle_crosses() {
+        // 0 ≤ x, 0 ≤ y, x ≤ 1 (bits 0, 1, 2).
+        let planes = [
+            Plane { c: [1.0, 0.0, 0.0, 0.0], k: 0.0 },
+            Plane { c: [0.0, 1.0, 0.0, 0.0], k: 0.0 },
+            Plane { c: [-1.0, 0.0, 0.0, 0.0], k: 1.0 },
+        ];
+        let at = |v: [[f32; 2]; 3]| v.map(|[x, y]| ClipVertex { p: [x, y, 1.0, 1.0], bary: [0.0; 3] });
+        let class = |v| match classify(&at(v), &planes) {
+            Classify::Inside => "inside".to_string(),
+            Classify::Outside => "outside".to_string(),
+            Classify::Straddles(mask) => format!("straddles {mask:03b}"),
+        };
+        let cases = [
+            ([[0.2, 0.2], [0.8, 0.2], [0.5, 0.9]], "inside"),
+            ([[0.0, 0.0], [1.0, 0.0], [0.5, 0.9]], "inside"),
+            ([[-0.5, 0.2], [-0.1, 0.2], [-0.3, 0.9]], "outside"),
+            ([[0.2, -0.5], [-0.1, 0.2], [0.3, 0.9]], "straddles 011"),
+            ([[-0.5, 0.2], [1.5, 0.2], [0.5, 0.9]], "straddles 101"),
+            ([[0.0, 0.2], [-0.1, 0.2], [-0.3, 0.9]], "straddles 001"),
+            ([[-0.5, 0.2], [0.0, 0.4], [-0.3, 0.9]], "straddles 001"),
+            ([[-0.5, 0.2], [-0.1, 0.2], [0.0, 0.9]], "straddles 001"),
+            ([[0.5, -0.2], [1.2, 0.3], [2.0, 0.9]], "straddles 110"),
+            ([[1.5, 0.2], [1.1, 0.2], [1.3, 0.9]], "outside"),
+        ];
+        for (v, want) in cases {
+            assert_eq!(class(v), want, "{v:?}");
+        }
+    }
+
     #[test]
     fn clipping_shared_edges_gives_identical_vertices() {
         let a = ClipVertex { p: [-3.0, 0.2, 1.0, 1.0], bary: [1.0, 0.0, 0.0] };

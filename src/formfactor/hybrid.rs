@@ -207,8 +207,30 @@ impl RowSource<PatchShot<'_>> for HybridRows {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::formfactor::tests::{floor_by_a_wall, from_centre, wall_error};
     use crate::mesh::MeshSettings;
     use crate::settings::MAX_PATCH_ELEMENTS;
+
+    /// A shot from [`floor_by_a_wall`]'s patch: the hemicube's one point misjudges the wall
+    /// elements by the patch's edge (the proximity error), the near field gives them the patch's
+    /// factor, and the row's total stays the hemicube's.
+    #[test]
+    fn near_receivers_get_the_patch_s_factor() {
+        let (model, p) = floor_by_a_wall();
+        let ones = vec![1.0; model.mesh.patches[p.index()].count as usize];
+        let shot = from_centre(&model, p, &ones);
+        let (mut far, mut hybrid) = (Vec::new(), Vec::new());
+        let never = &crate::cancel::never;
+        let far_cov = HemicubeRows::new(&model, 128).fill(&model, &shot, &mut far, never).expect("never");
+        let cov = HybridRows::new(&model, 128).fill(&model, &shot, &mut hybrid, never).expect("never");
+        assert_eq!(cov, far_cov);
+        let total: f64 = hybrid.iter().map(|e| e.1).sum();
+        assert!((total - cov.elements).abs() < 1e-12, "{total} vs {cov:?}");
+        let (hemicube_error, hybrid_error) = (wall_error(&model, p, &far), wall_error(&model, p, &hybrid));
+        // Measured: 27.8 % and 5.2 % (the rest is the far wall's pixel error at R = 128).
+        assert!(hemicube_error > 0.2, "the hemicube alone is this far off: {hemicube_error}");
+        assert!(hybrid_error < 0.12, "hybrid {hybrid_error} against the hemicube's {hemicube_error}");
+    }
 
     /// The cap leaves out only the patches of unrefined input: every patch of a refined mesh, at
     /// the most elements per patch the settings allow, gets its near field.

@@ -170,7 +170,7 @@ pub(crate) fn spread_points(p: &[DVec3; 3], n: usize) -> impl Iterator<Item = DV
 mod tests {
     use super::*;
     use crate::color::{Radiance, Rgb};
-    use crate::mesh::MeshSettings;
+    use crate::mesh::{MeshSettings, PatchId};
     use crate::scene::{Material, Scene};
     use glam::Vec3;
 
@@ -200,6 +200,81 @@ mod tests {
             double_sided: false,
             textures: Default::default(),
         })
+    }
+
+    /// A unit floor facing up, a unit ceiling 1 m above it facing down and a unit wall standing on
+    /// the floor's edge x = 0 facing +x, each of 8 × 8 quads kept as they are (more triangles than
+    /// the element budget), in patches of 4 elements; and the floor patch by the middle of the
+    /// wall's foot. The ceiling is beyond that patch's near field, most of the wall within it.
+    pub(crate) fn floor_by_a_wall() -> (crate::model::Model, PatchId) {
+        let mut s = Scene::new();
+        let m = grey(&mut s);
+        grid(&mut s, m, Vec3::ZERO, (Vec3::X, 8), (Vec3::Y, 8));
+        grid(&mut s, m, Vec3::Z, (Vec3::Y, 8), (Vec3::X, 8));
+        grid(&mut s, m, Vec3::ZERO, (Vec3::Y, 8), (Vec3::Z, 8));
+        let model = crate::model::Model::of(&s, &MeshSettings { elements_per_patch: 4, ..MeshSettings::new(256) });
+        let mesh = &model.mesh;
+        assert_eq!(mesh.elements.len(), 3 * 128, "the input's own triangles");
+        let foot = DVec3::new(0.0, 0.5, 0.0);
+        let nearest = (0..mesh.elements.len())
+            .filter(|&j| mesh.elements[j].normal.z > 0.5)
+            .min_by(|&a, &b| {
+                let d = |j: usize| (mesh.elements[j].centroid - foot).length();
+                d(a).total_cmp(&d(b))
+            })
+            .expect("floor elements");
+        let p = mesh.elements[nearest].patch;
+        let size_p = mesh.patches[p.index()].area.sqrt();
+        assert!(size_p < 0.4, "the ceiling is beyond the patch's near field: size {size_p}");
+        (model, p)
+    }
+
+    /// A shot of patch `p` lit evenly (`ones`, one per member), from its centroid.
+    pub(crate) fn from_centre<'a>(model: &crate::model::Model, p: PatchId, ones: &'a [f64]) -> PatchShot<'a> {
+        let patch = &model.mesh.patches[p.index()];
+        PatchShot {
+            patch: p,
+            point: patch.centroid,
+            normal: patch.normal,
+            turn: 0.0,
+            resolution: Resolution::Full,
+            member_radiosity: ones,
+            member_power: patch.area,
+        }
+    }
+
+    /// The factor from patch `p` to `polygon`, `(1/A_p) ∫_p F_{dA→polygon} dA`: exact point
+    /// factors averaged over 256 points of each member element.
+    pub(crate) fn patch_factor(mesh: &crate::mesh::Mesh, p: PatchId, polygon: &[DVec3]) -> f64 {
+        let (mut sum, mut area) = (0.0, 0.0);
+        for &e in mesh.patch_members(p) {
+            let el = &mesh.elements[e as usize];
+            let points: Vec<DVec3> = spread_points(&mesh.polygon(el), 16).collect();
+            let mean = points.iter().map(|&x| crate::analytic::point_to_polygon(x, el.normal, polygon)).sum::<f64>()
+                / points.len() as f64;
+            sum += mean * el.area;
+            area += el.area;
+        }
+        sum / area
+    }
+
+    /// Over the wall elements of [`floor_by_a_wall`], the relative L1 error of `row`'s factors
+    /// from patch `p` against [`patch_factor`]: `Σ_j |F_j − F̂_j| / Σ_j F̂_j`.
+    pub(crate) fn wall_error(model: &crate::model::Model, p: PatchId, row: &Row) -> f64 {
+        let mesh = &model.mesh;
+        let mut got = vec![0.0; mesh.elements.len()];
+        for &(j, f) in row {
+            got[j.index()] += f;
+        }
+        let (mut off, mut total) = (0.0, 0.0);
+        for (j, e) in mesh.elements.iter().enumerate() {
+            if e.normal.x > 0.5 {
+                let exact = patch_factor(mesh, p, &mesh.polygon(e));
+                off += (got[j] - exact).abs();
+                total += exact;
+            }
+        }
+        off / total
     }
 
     /// A square of half-side `half` centred on the z axis at height `z`, facing +z, in `n × n` quads.

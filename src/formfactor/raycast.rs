@@ -104,55 +104,20 @@ impl RowSource<PatchShot<'_>> for RaycastRows {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::formfactor::spread_points;
-    use crate::formfactor::tests::{grey, grid};
-    use crate::formfactor::Resolution;
-    use crate::mesh::{MeshSettings, PatchId};
+    use crate::formfactor::tests::{floor_by_a_wall, from_centre, grey, grid, patch_factor, wall_error};
+    use crate::mesh::MeshSettings;
     use crate::scene::Scene;
     use glam::Vec3;
 
-    /// A shot of patch `p` lit evenly (`ones`, one per member), from its centroid.
-    fn from_centre<'a>(model: &Model, p: PatchId, ones: &'a [f64]) -> PatchShot<'a> {
-        let patch = &model.mesh.patches[p.index()];
-        PatchShot {
-            patch: p,
-            point: patch.centroid,
-            normal: patch.normal,
-            turn: 0.0,
-            resolution: Resolution::Full,
-            member_radiosity: ones,
-            member_power: patch.area,
-        }
-    }
-
-    /// A unit floor facing up, a unit ceiling 1 m above it facing down and a unit wall standing on
-    /// the floor's edge x = 0 facing +x, each of 8 × 8 quads kept as they are (more triangles than
-    /// the element budget). One shot from the floor patch by the middle of the wall's foot: the
-    /// ceiling is all far, and gets the factor from the lifted eye to it (the sum of its elements'
-    /// polygons); the wall is mostly near, and gets the patch's factor to it, here by quadrature
-    /// over the patch of exact point factors.
+    /// One shot from [`floor_by_a_wall`]'s patch: the ceiling is all far, and gets the factor
+    /// from the lifted eye to it (the sum of its elements' polygons); the wall is mostly near, and
+    /// gets the patch's factor to it, in all and element by element.
     #[test]
     fn far_receivers_get_the_eye_s_factor_and_near_ones_the_patch_s() {
-        let mut s = Scene::new();
-        let m = grey(&mut s);
-        grid(&mut s, m, Vec3::ZERO, (Vec3::X, 8), (Vec3::Y, 8));
-        grid(&mut s, m, Vec3::Z, (Vec3::Y, 8), (Vec3::X, 8));
-        grid(&mut s, m, Vec3::ZERO, (Vec3::Y, 8), (Vec3::Z, 8));
-        let model = Model::of(&s, &MeshSettings { elements_per_patch: 4, ..MeshSettings::new(256) });
+        let (model, p) = floor_by_a_wall();
         let mesh = &model.mesh;
-        assert_eq!(mesh.elements.len(), 3 * 128, "the input's own triangles");
-        let foot = DVec3::new(0.0, 0.5, 0.0);
-        let nearest = (0..mesh.elements.len())
-            .filter(|&j| mesh.elements[j].normal.z > 0.5)
-            .min_by(|&a, &b| {
-                let d = |j: usize| (mesh.elements[j].centroid - foot).length();
-                d(a).total_cmp(&d(b))
-            })
-            .expect("floor elements");
-        let p = mesh.elements[nearest].patch;
         let patch = &mesh.patches[p.index()];
         let size_p = patch.area.sqrt();
-        assert!(size_p < 0.4, "the ceiling is beyond the patch's near field: size {size_p}");
         let ones = vec![1.0; patch.count as usize];
         let shot = from_centre(&model, p, &ones);
         let mut row = Vec::new();
@@ -167,19 +132,12 @@ mod tests {
         let square = |o: DVec3, u: DVec3, v: DVec3| [o, o + u, o + u + v, o + v];
         let from_eye = point_to_polygon(eye, patch.normal, &square(DVec3::Z, DVec3::X, DVec3::Y));
         assert!((ceiling / from_eye - 1.0).abs() < 1e-9, "ceiling {ceiling} against {from_eye}");
-        let wall_polygon = square(DVec3::ZERO, DVec3::Y, DVec3::Z);
-        let (mut sum, mut area) = (0.0, 0.0);
-        for &e in mesh.patch_members(p) {
-            let el = &mesh.elements[e as usize];
-            let points: Vec<DVec3> = spread_points(&mesh.polygon(el), 16).collect();
-            let mean = points.iter().map(|&x| point_to_polygon(x, el.normal, &wall_polygon)).sum::<f64>()
-                / points.len() as f64;
-            sum += mean * el.area;
-            area += el.area;
-        }
-        let exact = sum / area;
+        let exact = patch_factor(mesh, p, &square(DVec3::ZERO, DVec3::Y, DVec3::Z));
         // Measured: +0.13 % (each near receiver's factor is taken from its centroid).
         assert!((wall / exact - 1.0).abs() < 3e-3, "wall {wall} against {exact}");
+        // Element by element: measured 3.9 % (26 % with the eye's factor for every receiver).
+        let each = wall_error(&model, p, &row);
+        assert!(each < 0.09, "{each}");
     }
 
     /// Two copies of a 4 m ceiling 1 m above a floor patch (a duplicated triangle soup) would each
