@@ -942,6 +942,12 @@ mod tests {
     use crate::mesh::MeshSettings;
     use crate::scene::{Material, Scene};
     use glam::Vec3;
+    use std::f64::consts::PI;
+
+    /// The largest channel of `|a − b|`.
+    fn off(a: Rgb, b: Rgb) -> f64 {
+        (a - b).map(f64::abs).max_channel()
+    }
 
     /// The formula and the figures its doc comment gives.
     #[test]
@@ -1021,6 +1027,133 @@ mod tests {
             // Five times √expected, which bounds a binomial count's standard deviation.
             assert!((h as f64 - expected).abs() < 5.0 * expected.sqrt() + 1.0, "member {k}: {h} vs {expected}");
         }
+    }
+
+    /// The published SplitMix64 sequences: from state 0, and from state 1234567.
+    #[test]
+    fn splitmix64_gives_the_reference_sequence() {
+        const GAMMA: u64 = 0x9E37_79B9_7F4A_7C15;
+        let from = |state: u64, k: u64| splitmix64(state.wrapping_add(k.wrapping_mul(GAMMA)));
+        assert_eq!(
+            [0, 1, 2].map(|k| from(0, k)),
+            [0xE220_A839_7B1D_CDAF, 0x6E78_9E6A_A1B9_65F4, 0x06C4_5D18_8009_454F]
+        );
+        assert_eq!([0, 1].map(|k| from(1_234_567, k)), [6_457_827_717_110_365_317, 3_203_168_211_198_807_973]);
+    }
+
+    #[test]
+    fn each_stop_reason_has_its_own_name() {
+        let names = StopReason::ALL.map(StopReason::as_str);
+        assert_eq!(names, ["converged", "max_shots", "time_limit", "cancelled", "not_finite"]);
+        for r in StopReason::ALL {
+            assert_eq!(StopReason::parse(r.as_str()), Some(r));
+        }
+        assert_eq!(StopReason::parse("xyzzy"), None);
+    }
+
+    /// A time limit that is not reached does not stop the solve.
+    #[test]
+    fn a_distant_time_limit_lets_the_solve_converge() {
+        let model = plates(1.0);
+        let settings =
+            SolverSettings { hemicube: 16, time_limit: Some(Duration::from_secs(3600)), ..SolverSettings::default() };
+        assert_eq!(Solver::new(&model, settings).run(&CancelToken::new(), &mut Quiet), StopReason::Converged);
+    }
+
+    /// Shots under `weak_shot` × the emitted power are drawn at half the resolution, shots over
+    /// `strong_shot` × it at twice, the rest at the hemicube's own; 0 turns either off.
+    #[test]
+    fn a_shot_s_resolution_follows_its_share_of_the_emitted_power() {
+        let model = plates(1.0);
+        let (weak, strong) = (1e-3, 5e-3);
+        let solver = Solver::new(&model, SolverSettings { weak_shot: weak, strong_shot: strong, ..Default::default() });
+        let emitted = solver.emitted_scalar;
+        assert!(emitted > 0.0);
+        let at = |solver: &Solver, share: f64| solver.resolution_for(share * emitted);
+        for (share, want) in [
+            (0.5 * weak, Resolution::Half),
+            (1.01 * weak, Resolution::Full),
+            (0.99 * strong, Resolution::Full),
+            (1.01 * strong, Resolution::Double),
+            (1.0, Resolution::Double),
+        ] {
+            assert_eq!(at(&solver, share), want, "share {share}");
+        }
+        let off = Solver::new(&model, SolverSettings { weak_shot: 0.0, strong_shot: 0.0, ..Default::default() });
+        for share in [1e-9, 0.5 * weak, 1.0] {
+            assert_eq!(at(&off, share), Resolution::Full, "share {share}");
+        }
+    }
+
+    /// Randomised shots turn their hemicubes by angles spread over the whole circle.
+    #[test]
+    fn shot_turns_cover_the_circle() {
+        let model = plates(1.0);
+        let mut solver = Solver::new(&model, SolverSettings::default());
+        let p = PatchId(0);
+        let shot = solver.unshot[0];
+        let turns: Vec<f64> = (0..64)
+            .map(|k| {
+                solver.shots = k;
+                solver.aim(p, shot).turn
+            })
+            .collect();
+        assert!(turns.iter().all(|t| (0.0..std::f64::consts::TAU).contains(t)), "{turns:?}");
+        let (lo, hi) = turns.iter().fold((f64::MAX, f64::MIN), |(lo, hi), &t| (lo.min(t), hi.max(t)));
+        assert!(hi - lo > 0.9 * std::f64::consts::TAU, "{lo} to {hi}");
+    }
+
+    /// What the display adds to the radiosity, `ρ (ambient spread by its shapes)`, adds up to the
+    /// ambient irradiance over the whole area, `Σ_j A_j (B̃_j − B_j) = ρ A Ē` (one ρ everywhere):
+    /// before any shot, while a shape has no landings yet, and later. In the open pair of plates
+    /// no shot meets a non-radiating back, so what lands is what does not escape.
+    #[test]
+    fn the_display_adds_the_ambient_power_and_lands_what_does_not_escape() {
+        let model = plates(1.0);
+        let mesh = &model.mesh;
+        let rho = mesh.elements[0].reflectance;
+        assert!(mesh.elements.iter().all(|e| e.reflectance == rho));
+        for shots in [0, 1, 2, 5, 10] {
+            let mut solver =
+                Solver::new(&model, SolverSettings { hemicube: 16, max_shots: Some(shots), ..Default::default() });
+            solver.run(&CancelToken::new(), &mut Quiet);
+            let added = solver
+                .display_radiosity()
+                .iter()
+                .zip(&solver.radiosity)
+                .zip(&mesh.elements)
+                .fold(Rgb::ZERO, |a, ((d, b), e)| a + (d.0 - b.0) * e.area);
+            let want = solver.ambient().0 * rho * mesh.element_area();
+            assert!(want.sum() > 0.0, "{shots} shots");
+            assert!(off(added, want) < 1e-9 * want.max_channel(), "{shots} shots: {added:?} vs {want:?}");
+            let e = solver.energy();
+            let landed = if shots == 0 { 1.0 } else { 1.0 - e.escaped.0.sum() / e.shot.0.sum() };
+            assert!(shots == 0 || landed < 0.9, "{shots} shots: the plates are open");
+            assert!((solver.landed_fraction() - landed).abs() < 1e-12, "{shots} shots");
+        }
+    }
+
+    /// A grey floor alone under a uniform sky of radiance L: one shot of the sky gives every element
+    /// irradiance π L, so B = ρ π L; the ledger books the power that landed, shot and emitted.
+    #[test]
+    fn the_sky_s_shot_lights_an_open_floor() {
+        let mut s = Scene::new();
+        let grey = s.add_material(Material { reflectance: Rgb::splat(0.5), ..Material::gltf_default() });
+        s.add_surface("floor", grey, vec![Vec3::ZERO, Vec3::X, Vec3::X + Vec3::Y, Vec3::Y], vec![[0, 1, 2], [0, 2, 3]])
+            .unwrap();
+        let mut model = Model::of(&s, &MeshSettings::new(32));
+        model.lights.sky = Some(crate::scene::Sky::Uniform(Radiance(Rgb::ONE)));
+        let mut solver = Solver::new(&model, SolverSettings::default());
+        let cov = solver.shoot_sky(&|| false).unwrap();
+        assert_eq!(cov.elements, 1.0);
+        for b in solver.radiosity() {
+            assert!(off(b.0, Rgb::splat(0.5 * PI)) < 1e-9, "{b:?}");
+        }
+        let e = solver.energy();
+        let area = model.mesh.element_area();
+        assert!(off(e.shot.0, Rgb::splat(PI * area)) < 1e-9, "{e:?}");
+        assert_eq!(e.emitted, e.shot);
+        assert!(off(e.reflected.0, Rgb::splat(0.5 * PI * area)) < 1e-9, "{e:?}");
     }
 
     /// A power that is not finite anywhere stops the solve as `NotFinite`: it is neither skipped by
