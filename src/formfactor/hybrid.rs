@@ -232,6 +232,51 @@ mod tests {
         assert!(hybrid_error < 0.12, "hybrid {hybrid_error} against the hemicube's {hemicube_error}");
     }
 
+    /// A patch of exactly [`NEAR_FIELD_MEMBERS`] elements still gets its near field: a 1 m floor of
+    /// 128 input triangles (more than the element budget, so kept and clustered into one patch), a
+    /// 0.2 m plate standing on its edge, facing it, and a ceiling 1 m above. The plate's factor is
+    /// the patch's, not what the hemicube sees from the floor's middle. The patch's rows are cached at its first
+    /// shot, and the next shot, from the cache, gives the same row.
+    #[test]
+    fn a_patch_at_the_cap_gets_its_near_field_and_caches_it() {
+        let mut s = crate::scene::Scene::new();
+        let m = crate::formfactor::tests::grey(&mut s);
+        let grid = crate::formfactor::tests::grid;
+        grid(&mut s, m, glam::Vec3::ZERO, (glam::Vec3::X, 8), (glam::Vec3::Y, 8));
+        grid(&mut s, m, glam::Vec3::new(0.0, 0.4, 0.0), (glam::Vec3::Y * 0.2, 1), (glam::Vec3::Z * 0.2, 1));
+        grid(&mut s, m, glam::Vec3::Z, (glam::Vec3::Y, 1), (glam::Vec3::X, 1));
+        let model = Model::of(&s, &MeshSettings { elements_per_patch: 64, ..MeshSettings::new(64) });
+        let mesh = &model.mesh;
+        let p = mesh.elements[0].patch;
+        assert_eq!(mesh.patches[p.index()].count as usize, NEAR_FIELD_MEMBERS);
+        let ones = vec![1.0; NEAR_FIELD_MEMBERS];
+        let shot = from_centre(&model, p, &ones);
+        let never = &crate::cancel::never;
+        let plate =
+            |row: &Row| -> f64 { row.iter().filter(|e| mesh.elements[e.0.index()].normal.x > 0.5).map(|e| e.1).sum() };
+        let mut far = Vec::new();
+        HemicubeRows::new(&model, 128).fill(&model, &shot, &mut far, never).expect("never");
+        let mut hybrid = HybridRows::new(&model, 128);
+        let mut first = Vec::new();
+        hybrid.fill(&model, &shot, &mut first, never).expect("never");
+        let rows = hybrid.cache[p.index()].as_ref().map(|r| r.entries.len() + r.factors.len());
+        assert_eq!(rows, Some(hybrid.cached), "cached at the first shot");
+        let mut again = Vec::new();
+        hybrid.fill(&model, &shot, &mut again, never).expect("never");
+        assert_eq!(first, again);
+        let polygon = [
+            DVec3::new(0.0, 0.4, 0.0),
+            DVec3::new(0.0, 0.6, 0.0),
+            DVec3::new(0.0, 0.6, 0.2),
+            DVec3::new(0.0, 0.4, 0.2),
+        ];
+        let exact = crate::formfactor::tests::patch_factor(mesh, p, &polygon);
+        let (hemicube, near) = (plate(&far) / exact - 1.0, plate(&first) / exact - 1.0);
+        // Measured: −47 % and +2.7 %.
+        assert!(hemicube < -0.3, "the hemicube alone is this far off: {hemicube}");
+        assert!(near.abs() < 0.06, "{near} against the hemicube's {hemicube}");
+    }
+
     /// The cap leaves out only the patches of unrefined input: every patch of a refined mesh, at
     /// the most elements per patch the settings allow, gets its near field.
     #[test]
