@@ -1156,6 +1156,39 @@ mod tests {
         assert!(off(e.reflected.0, Rgb::splat(0.5 * PI * area)) < 1e-9, "{e:?}");
     }
 
+    /// Plain shooting (ω = 1) leaves a shooter's channels at exactly zero; in a grey plate that
+    /// is lit white by a black light and then only red by a red wall, green and blue stay at zero
+    /// after its first shot. A zero channel is not a take-back of over-shot power: the solve goes
+    /// on shooting the red and converges.
+    #[test]
+    fn a_channel_that_dies_out_does_not_stall_plain_shooting() {
+        let mut s = Scene::new();
+        let material = |reflectance: Rgb, emission: f64| Material {
+            reflectance,
+            emission: Radiance(Rgb::splat(emission)),
+            ..Material::gltf_default()
+        };
+        let light = s.add_material(material(Rgb::ZERO, 1.0));
+        let grey = s.add_material(material(Rgb::splat(0.5), 0.0));
+        let red = s.add_material(material(Rgb::new(0.8, 0.0, 0.0), 0.0));
+        let quad = |s: &mut Scene, m, o: Vec3, u: Vec3, v: Vec3| {
+            s.add_surface("q", m, vec![o, o + u, o + u + v, o + v], vec![[0, 1, 2], [0, 2, 3]]).unwrap();
+        };
+        quad(&mut s, light, Vec3::ZERO, Vec3::X, Vec3::Y);
+        quad(&mut s, grey, Vec3::Z, Vec3::Y, Vec3::X);
+        quad(&mut s, red, Vec3::new(-0.5, 0.0, 0.0), Vec3::Y, Vec3::Z);
+        let model = Model::of(&s, &MeshSettings::new(64));
+        let settings =
+            SolverSettings { hemicube: 16, overshoot: Some(1.0), threshold: 1e-6, max_shots: Some(10_000), ..Default::default() };
+        let mut solver = Solver::new(&model, settings);
+        assert_eq!(solver.run(&CancelToken::new(), &mut Quiet), StopReason::Converged, "{} shots", solver.shots);
+        let grey_patches = model.mesh.elements.iter().filter(|e| e.reflectance == Rgb::splat(0.5)).map(|e| e.patch);
+        let zero = grey_patches
+            .filter(|p| solver.patch_shots[p.index()] > 1 && solver.unshot[p.index()].0.to_array()[1..] == [0.0, 0.0])
+            .count();
+        assert!(zero > 0, "some grey patch shoots again with green and blue at zero");
+    }
+
     /// A power that is not finite anywhere stops the solve as `NotFinite`: it is neither skipped by
     /// the shooter choice nor taken for convergence.
     #[test]
