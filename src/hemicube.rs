@@ -737,11 +737,13 @@ mod tests {
         let n = mesh.elements.len();
         let mut h = Hemicube::new(128, n);
         let mut worst: f64 = 0.0;
-        for k in [0, n / 5, 2 * n / 5, 3 * n / 5, 4 * n / 5, n - 1] {
+        // (Element 0 sees no element: its `moved / total` would be NaN, which `max` skips.)
+        for k in [n / 5, 2 * n / 5, 3 * n / 5, 4 * n / 5, n - 1] {
             let (ct, rt) = shoot(&mut h, &mesh, &trees, k, Resolution::Full);
             let (cf, rf) = shoot(&mut h, &mesh, &faces, k, Resolution::Full);
             assert!((ct.elements - cf.elements).abs() < 1e-4, "element {k}: {ct:?} vs {cf:?}");
             let total: f64 = rf.iter().sum();
+            assert!(total > 0.0, "element {k} sees no element");
             let moved: f64 = rt.iter().zip(&rf).map(|(a, b)| (a - b).abs()).sum();
             worst = worst.max(moved / total);
         }

@@ -1178,8 +1178,13 @@ mod tests {
         quad(&mut s, grey, Vec3::Z, Vec3::Y, Vec3::X);
         quad(&mut s, red, Vec3::new(-0.5, 0.0, 0.0), Vec3::Y, Vec3::Z);
         let model = Model::of(&s, &MeshSettings::new(64));
-        let settings =
-            SolverSettings { hemicube: 16, overshoot: Some(1.0), threshold: 1e-6, max_shots: Some(10_000), ..Default::default() };
+        let settings = SolverSettings {
+            hemicube: 16,
+            overshoot: Some(1.0),
+            threshold: 1e-6,
+            max_shots: Some(10_000),
+            ..Default::default()
+        };
         let mut solver = Solver::new(&model, settings);
         assert_eq!(solver.run(&CancelToken::new(), &mut Quiet), StopReason::Converged, "{} shots", solver.shots);
         let grey_patches = model.mesh.elements.iter().filter(|e| e.reflectance == Rgb::splat(0.5)).map(|e| e.patch);
