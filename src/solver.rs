@@ -1105,31 +1105,59 @@ mod tests {
 
     /// What the display adds to the radiosity, `ρ (ambient spread by its shapes)`, adds up to the
     /// ambient irradiance over the whole area, `Σ_j A_j (B̃_j − B_j) = ρ A Ē` (one ρ everywhere):
-    /// before any shot, while a shape has no landings yet, and later. In the open pair of plates
-    /// no shot meets a non-radiating back, so what lands is what does not escape.
+    /// before any shot, while a shape has no landings yet, and later. On the open pair of plates,
+    /// and on a dark floor under a point light, whose one shot leaves little unshot (so the
+    /// shapes count) and lands in neither shape (a light's shot is not a patch's). No shot meets
+    /// a non-radiating back, so what lands is what does not escape.
     #[test]
     fn the_display_adds_the_ambient_power_and_lands_what_does_not_escape() {
-        let model = plates(1.0);
-        let mesh = &model.mesh;
-        let rho = mesh.elements[0].reflectance;
-        assert!(mesh.elements.iter().all(|e| e.reflectance == rho));
-        for shots in [0, 1, 2, 5, 10] {
-            let mut solver =
-                Solver::new(&model, SolverSettings { hemicube: 16, max_shots: Some(shots), ..Default::default() });
-            solver.run(&CancelToken::new(), &mut Quiet);
-            let added = solver
-                .display_radiosity()
-                .iter()
-                .zip(&solver.radiosity)
-                .zip(&mesh.elements)
-                .fold(Rgb::ZERO, |a, ((d, b), e)| a + (d.0 - b.0) * e.area);
-            let want = solver.ambient().0 * rho * mesh.element_area();
-            assert!(want.sum() > 0.0, "{shots} shots");
-            assert!(off(added, want) < 1e-9 * want.max_channel(), "{shots} shots: {added:?} vs {want:?}");
-            let e = solver.energy();
-            let landed = if shots == 0 { 1.0 } else { 1.0 - e.escaped.0.sum() / e.shot.0.sum() };
-            assert!(shots == 0 || landed < 0.9, "{shots} shots: the plates are open");
-            assert!((solver.landed_fraction() - landed).abs() < 1e-12, "{shots} shots");
+        let lit_floor = {
+            let mut s = Scene::new();
+            let dark = s.add_material(Material { reflectance: Rgb::splat(0.2), ..Material::gltf_default() });
+            s.add_surface(
+                "floor",
+                dark,
+                vec![Vec3::ZERO, Vec3::X, Vec3::X + Vec3::Y, Vec3::Y],
+                vec![[0, 1, 2], [0, 2, 3]],
+            )
+            .unwrap();
+            let mut model = Model::of(&s, &MeshSettings::new(64));
+            model.lights.points.push(crate::scene::PointLight {
+                node: crate::scene::Named { index: 0, name: None },
+                position: Vec3::new(0.5, 0.5, 1.0),
+                intensity: Rgb::ONE,
+                spot: None,
+            });
+            model
+        };
+        for (name, model, shot_counts) in
+            [("plates", plates(1.0), &[0, 1, 2, 5, 10][..]), ("lit floor", lit_floor, &[0, 1])]
+        {
+            let mesh = &model.mesh;
+            let rho = mesh.elements[0].reflectance;
+            assert!(mesh.elements.iter().all(|e| e.reflectance == rho));
+            for &shots in shot_counts {
+                let settings = SolverSettings { hemicube: 16, max_shots: Some(shots), ..Default::default() };
+                let mut solver = Solver::new(&model, settings);
+                solver.run(&CancelToken::new(), &mut Quiet);
+                let added = solver
+                    .display_radiosity()
+                    .iter()
+                    .zip(&solver.radiosity)
+                    .zip(&mesh.elements)
+                    .fold(Rgb::ZERO, |a, ((d, b), e)| a + (d.0 - b.0) * e.area);
+                let want = solver.ambient().0 * rho * mesh.element_area();
+                let at = format!("{name}, {shots} shots");
+                assert!(want.sum() > 0.0, "{at}");
+                assert!(off(added, want) < 1e-9 * want.max_channel(), "{at}: {added:?} vs {want:?}");
+                let e = solver.energy();
+                let landed = if shots == 0 { 1.0 } else { 1.0 - e.escaped.0.sum() / e.shot.0.sum() };
+                assert!(shots == 0 || landed < 0.9, "{at}: the scene is open");
+                assert!((solver.landed_fraction() - landed).abs() < 1e-12, "{at}");
+                if name == "lit floor" && shots == 1 {
+                    assert!(ambient_shape(solver.unshot_fraction()) > 0.5, "{at}: little is left unshot");
+                }
+            }
         }
     }
 
