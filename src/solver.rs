@@ -1106,9 +1106,9 @@ mod tests {
     /// What the display adds to the radiosity, `ρ (ambient spread by its shapes)`, adds up to the
     /// ambient irradiance over the whole area, `Σ_j A_j (B̃_j − B_j) = ρ A Ē` (one ρ everywhere):
     /// before any shot, while a shape has no landings yet, and later. On the open pair of plates,
-    /// and on a dark floor under a point light, whose one shot leaves little unshot (so the
-    /// shapes count) and lands in neither shape (a light's shot is not a patch's). No shot meets
-    /// a non-radiating back, so what lands is what does not escape.
+    /// and on a dark floor under a point light and a faint emitter: the light's one shot leaves
+    /// little unshot (so the shapes count) and lands in neither shape (a light's shot is not a
+    /// patch's). No shot meets a non-radiating back, so what lands is what does not escape.
     #[test]
     fn the_display_adds_the_ambient_power_and_lands_what_does_not_escape() {
         let lit_floor = {
@@ -1121,6 +1121,14 @@ mod tests {
                 vec![[0, 1, 2], [0, 2, 3]],
             )
             .unwrap();
+            // A faint emitter facing the floor, which has not shot yet after the light.
+            let glow = s.add_material(Material {
+                reflectance: Rgb::splat(0.2),
+                emission: Radiance(Rgb::splat(0.01)),
+                ..Material::gltf_default()
+            });
+            let (o, u, v) = (Vec3::new(0.4, 0.4, 0.5), Vec3::Y * 0.1, Vec3::X * 0.1);
+            s.add_surface("glow", glow, vec![o, o + u, o + u + v, o + v], vec![[0, 1, 2], [0, 2, 3]]).unwrap();
             let mut model = Model::of(&s, &MeshSettings::new(64));
             model.lights.points.push(crate::scene::PointLight {
                 node: crate::scene::Named { index: 0, name: None },
