@@ -235,8 +235,8 @@ mod tests {
     /// A patch of exactly [`NEAR_FIELD_MEMBERS`] elements still gets its near field: a 1 m floor of
     /// 128 input triangles (more than the element budget, so kept and clustered into one patch), a
     /// 0.2 m plate standing on its edge, facing it, and a ceiling 1 m above. The plate's factor is
-    /// the patch's, not what the hemicube sees from the floor's middle. The patch's rows are cached at its first
-    /// shot, and the next shot, from the cache, gives the same row.
+    /// the patch's, not what the hemicube sees from the floor's middle. The patch's rows are
+    /// cached at its first shot, and the next shot, from the cache, gives the same row.
     #[test]
     fn a_patch_at_the_cap_gets_its_near_field_and_caches_it() {
         let mut s = crate::scene::Scene::new();
