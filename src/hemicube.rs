@@ -719,36 +719,70 @@ mod tests {
     }
 
     /// Drawing each patch as one tree and resolving every pixel to the leaf holding its point gives
-    /// the row that drawing each face on its own gives: the point of [`DrawList`]'s trees.
+    /// the row that drawing each face on its own gives: the point of [`DrawList`]'s trees. On the
+    /// Cornell box, and on a refined floor under a ceiling, whose first tree is in sight (its front's
+    /// pixels hold `TREE` alone).
     #[test]
     fn trees_give_the_row_of_their_faces_drawn_one_by_one() {
-        let mesh = cornell_mesh(2000);
-        let trees = DrawList::build(&mesh);
-        assert!(trees.tree.iter().filter(|&&t| t != NO_TREE).count() * 4 > trees.tris.len(), "mostly trees");
-        let faces = DrawList {
-            positions: mesh.positions.clone(),
-            tris: mesh.faces.iter().map(|f| f.v).collect(),
-            face: (0..mesh.faces.len() as u32).collect(),
-            tree: vec![NO_TREE; mesh.faces.len()],
-            trees: Vec::new(),
-            tree_faces: Vec::new(),
-            elements: mesh.faces.iter().map(|f| [f.front, f.back]).collect(),
+        let floor_and_ceiling = {
+            let mut s = crate::scene::Scene::new();
+            let m = crate::formfactor::tests::grey(&mut s);
+            let grid = crate::formfactor::tests::grid;
+            // Off the pixel grid: aligned, the elements' diagonals run through pixel centres.
+            let o = Vec3::new(0.0123, 0.0371, 0.0);
+            grid(&mut s, m, o, (Vec3::X, 1), (Vec3::Y, 1));
+            grid(&mut s, m, o + Vec3::Z * 1.0137, (Vec3::Y, 1), (Vec3::X, 1));
+            crate::mesh::Mesh::build(&s, &crate::mesh::MeshSettings::new(500))
         };
-        let n = mesh.elements.len();
-        let mut h = Hemicube::new(128, n);
-        let mut worst: f64 = 0.0;
-        // (Element 0 sees no element: its `moved / total` would be NaN, which `max` skips.)
-        for k in [n / 5, 2 * n / 5, 3 * n / 5, 4 * n / 5, n - 1] {
-            let (ct, rt) = shoot(&mut h, &mesh, &trees, k, Resolution::Full);
-            let (cf, rf) = shoot(&mut h, &mesh, &faces, k, Resolution::Full);
-            assert!((ct.elements - cf.elements).abs() < 1e-4, "element {k}: {ct:?} vs {cf:?}");
-            let total: f64 = rf.iter().sum();
-            assert!(total > 0.0, "element {k} sees no element");
-            let moved: f64 = rt.iter().zip(&rf).map(|(a, b)| (a - b).abs()).sum();
-            worst = worst.max(moved / total);
+        // The Cornell box's first tree is under a block. The bound on the fraction of a row that
+        // changes hands: pixels whose centre lies on a split line, on the Cornell box (measured
+        // 0.14 % at worst). On the floor under a ceiling 5.0 % was measured (0.8 % at R = 512), all
+        // of it between elements of the same tree, while the trees locate points near every
+        // leaf's corners exactly: why is not known yet.
+        for (name, mesh, tree_0_seen, bound) in
+            [("Cornell box", cornell_mesh(2000), false, 5e-3), ("floor and ceiling", floor_and_ceiling, true, 0.1)]
+        {
+            let trees = DrawList::build(&mesh);
+            let in_trees = trees.tree.iter().filter(|&&t| t != NO_TREE).count();
+            assert!(in_trees * 4 > trees.tris.len(), "{name}: mostly trees");
+            let faces = DrawList {
+                positions: mesh.positions.clone(),
+                tris: mesh.faces.iter().map(|f| f.v).collect(),
+                face: (0..mesh.faces.len() as u32).collect(),
+                tree: vec![NO_TREE; mesh.faces.len()],
+                trees: Vec::new(),
+                tree_faces: Vec::new(),
+                elements: mesh.faces.iter().map(|f| [f.front, f.back]).collect(),
+            };
+            let n = mesh.elements.len();
+            let mut h = Hemicube::new(128, n);
+            // The element that sees the front of tree 0 best.
+            let tree_0: Vec<usize> =
+                trees.tree_faces[0].iter().map(|&f| trees.elements[f as usize][0] as usize).collect();
+            let front_of_tree_0 = {
+                let e = &mesh.elements[tree_0[0]];
+                let seen = |k: &usize| {
+                    let r = &mesh.elements[*k];
+                    let d = e.centroid - r.centroid;
+                    (r.normal.dot(d) * -e.normal.dot(d)).max(0.0) / d.length_squared().powi(2).max(1e-12)
+                };
+                (0..n).max_by(|a, b| seen(a).total_cmp(&seen(b))).expect("elements")
+            };
+            let mut worst: f64 = 0.0;
+            for k in [n / 5, 2 * n / 5, 3 * n / 5, 4 * n / 5, n - 1, front_of_tree_0] {
+                let (ct, rt) = shoot(&mut h, &mesh, &trees, k, Resolution::Full);
+                let (cf, rf) = shoot(&mut h, &mesh, &faces, k, Resolution::Full);
+                assert!((ct.elements - cf.elements).abs() < 1e-4, "{name}, element {k}: {ct:?} vs {cf:?}");
+                let total: f64 = rf.iter().sum();
+                assert!(total > 0.0, "{name}, element {k} sees no element");
+                let moved: f64 = rt.iter().zip(&rf).map(|(a, b)| (a - b).abs()).sum();
+                worst = worst.max(moved / total);
+            }
+            let (_, row) = shoot(&mut h, &mesh, &trees, front_of_tree_0, Resolution::Full);
+            assert_eq!(tree_0.iter().any(|&e| row[e] > 0.0), tree_0_seen, "{name}: tree 0 in sight");
+            // Only pixels whose centre lies on a split line can change hands.
+            assert!(worst < 5e-3, "{name}: {worst}");
         }
-        // Only pixels whose centre lies on a split line can change hands.
-        assert!(worst < 5e-3, "{worst}");
     }
 
     /// Every pixel's weight goes to exactly one of the row, the occluders and the sky, at every

@@ -167,7 +167,7 @@ pub(crate) fn spread_points(p: &[DVec3; 3], n: usize) -> impl Iterator<Item = DV
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use crate::color::{Radiance, Rgb};
     use crate::mesh::{MeshSettings, PatchId};
