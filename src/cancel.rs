@@ -54,6 +54,15 @@ mod tests {
     use std::sync::atomic::AtomicUsize;
 
     #[test]
+    fn a_token_is_cancelled_once_cancelled_and_in_every_clone() {
+        let token = CancelToken::new();
+        let clone = token.clone();
+        assert!(!token.is_cancelled());
+        clone.cancel();
+        assert!(token.is_cancelled() && clone.is_cancelled());
+    }
+
+    #[test]
     fn a_loop_asks_once_every_check_every_items_at_the_last_of_each_run() {
         let asked = AtomicUsize::new(0);
         let never_fires = || {

@@ -575,8 +575,9 @@ mod tests {
     fn delta_form_factors_sum_to_one_at_every_resolution() {
         for r in [2, 4, 8, 16, 32, 64, 100, 128, 256, 512] {
             let d = DeltaFormFactors::new(r);
-            let total = d.total();
+            let total: f64 = FACES.iter().map(|&f| d.weights(f).iter().sum::<f64>()).sum();
             assert!((total - 1.0).abs() < 1e-12, "R = {r}: Σ ΔF = {total}");
+            assert!((d.total() - total).abs() < 1e-15, "R = {r}: {} against {total}", d.total());
         }
     }
 
