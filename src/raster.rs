@@ -123,16 +123,18 @@ fn clip_one(src: &Polygon, dst: &mut Polygon, pl: &Plane) {
     for i in 0..src.len {
         let j = if i + 1 == src.len { 0 } else { i + 1 };
         let (vi, vj) = (&src.v[i], &src.v[j]);
+        // A vertex on the plane is inside and is the crossing itself: an edge gets a crossing only
+        // where its ends are strictly on opposite sides, so no vertex is emitted twice.
         if d[i] >= 0.0 {
             if n < MAX_CLIPPED {
                 dst.v[n] = *vi;
                 n += 1;
             }
-            if d[j] < 0.0 && n < MAX_CLIPPED {
+            if d[i] > 0.0 && d[j] < 0.0 && n < MAX_CLIPPED {
                 dst.v[n] = intersect(vi, d[i], vj, d[j]);
                 n += 1;
             }
-        } else if d[j] >= 0.0 && n < MAX_CLIPPED {
+        } else if d[j] > 0.0 && n < MAX_CLIPPED {
             dst.v[n] = intersect(vi, d[i], vj, d[j]);
             n += 1;
         }
@@ -428,6 +430,7 @@ mod tests {
         let cases = [
             ([[0.2, 0.2], [0.8, 0.2], [0.5, 0.9]], "inside"),
             ([[0.0, 0.0], [1.0, 0.0], [0.5, 0.9]], "inside"),
+            ([[0.2, 0.2], [0.8, 0.2], [0.5, 0.0]], "inside"),
             ([[-0.5, 0.2], [-0.1, 0.2], [-0.3, 0.9]], "outside"),
             ([[0.2, -0.5], [-0.1, 0.2], [0.3, 0.9]], "straddles 011"),
             ([[-0.5, 0.2], [1.5, 0.2], [0.5, 0.9]], "straddles 101"),
@@ -454,6 +457,31 @@ mod tests {
         clip(&mut poly, &planes, 1);
         assert_eq!(poly.len, 4);
         assert!(poly.v[..poly.len].iter().all(|v| planes[0].distance(&v.p) >= -1e-6));
+    }
+
+    /// A vertex on the plane is kept, once, whichever side its neighbours are on; the part beyond
+    /// the plane is cut at the plane. (A duplicate would only add a zero-area fan triangle, but it
+    /// takes a slot of the nine a clipped polygon has.)
+    #[test]
+    fn clipping_keeps_a_vertex_on_the_plane_once() {
+        let plane = [Plane { c: [1.0, 0.0, 0.0, 0.0], k: 0.0 }];
+        let v = |x: f32, y: f32, i: usize| {
+            let mut bary = [0.0; 3];
+            bary[i] = 1.0;
+            ClipVertex { p: [x, y, 1.0, 1.0], bary }
+        };
+        for (tri, want) in [
+            ([v(0.0, 0.0, 0), v(1.0, 0.0, 1), v(0.5, 1.0, 2)], vec![[0.0, 0.0], [1.0, 0.0], [0.5, 1.0]]),
+            ([v(1.0, 0.0, 0), v(0.0, 0.5, 1), v(1.0, 1.0, 2)], vec![[1.0, 0.0], [0.0, 0.5], [1.0, 1.0]]),
+            ([v(0.0, 0.0, 0), v(1.0, 0.0, 1), v(-1.0, 1.0, 2)], vec![[0.0, 0.0], [1.0, 0.0], [0.0, 0.5]]),
+            ([v(0.0, 0.0, 0), v(-1.0, 1.0, 1), v(1.0, 0.0, 2)], vec![[0.0, 0.0], [0.0, 0.5], [1.0, 0.0]]),
+            ([v(0.0, 0.0, 0), v(-1.0, 0.0, 1), v(-1.0, 1.0, 2)], vec![[0.0, 0.0]]),
+        ] {
+            let mut poly = Polygon::triangle(tri);
+            clip(&mut poly, &plane, 1);
+            let got: Vec<[f32; 2]> = poly.v[..poly.len].iter().map(|c| [c.p[0], c.p[1]]).collect();
+            assert_eq!(got, want);
+        }
     }
 
     proptest! {
