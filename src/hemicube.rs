@@ -735,13 +735,9 @@ mod tests {
             grid(&mut s, m, o + Vec3::Z * 1.0137, (Vec3::Y, 1), (Vec3::X, 1));
             crate::mesh::Mesh::build(&s, &crate::mesh::MeshSettings::new(500))
         };
-        // The Cornell box's first tree is under a block. The bound on the fraction of a row that
-        // changes hands: pixels whose centre lies on a split line, on the Cornell box (measured
-        // 0.14 % at worst). On the floor under a ceiling 5.0 % was measured (0.8 % at R = 512), all
-        // of it between elements of the same tree, while the trees locate points near every
-        // leaf's corners exactly: why is not known yet.
-        for (name, mesh, tree_0_seen, bound) in
-            [("Cornell box", cornell_mesh(2000), false, 5e-3), ("floor and ceiling", floor_and_ceiling, true, 0.1)]
+        // The Cornell box's first tree is under a block.
+        for (name, mesh, tree_0_seen) in
+            [("Cornell box", cornell_mesh(2000), false), ("floor and ceiling", floor_and_ceiling, true)]
         {
             let trees = DrawList::build(&mesh);
             let in_trees = trees.tree.iter().filter(|&&t| t != NO_TREE).count();
