@@ -1169,6 +1169,27 @@ mod tests {
         }
     }
 
+    /// A patch's shot tallies, per receiver, the power that landed on it before its reflectance,
+    /// `Φ F_j = ΔB_j A_j / ρ_j` (the ambient term's shapes): an emitter's first shot as direct
+    /// light, and nothing as reflected light yet.
+    #[test]
+    fn a_shot_tallies_what_landed_where() {
+        let model = plates(1.0);
+        let mut solver = Solver::new(&model, SolverSettings { hemicube: 16, max_shots: Some(1), ..Default::default() });
+        solver.run(&CancelToken::new(), &mut Quiet);
+        assert_eq!(solver.shots, 1);
+        let mut landed = 0;
+        for (j, e) in model.mesh.elements.iter().enumerate() {
+            let gained = (solver.radiosity[j].0 - e.emission.0) * e.area;
+            let want = gained.zip(e.reflectance, |g, r| g / r);
+            let [direct, reflected] = solver.landed[j].map(Rgb::from_f32);
+            assert!(off(direct, want) <= 1e-6 * want.max_channel(), "element {j}: {direct:?} vs {want:?}");
+            assert_eq!(reflected, Rgb::ZERO);
+            landed += usize::from(want.sum() > 0.0);
+        }
+        assert!(landed > 0);
+    }
+
     /// A grey floor alone under a uniform sky of radiance L: one shot of the sky gives every element
     /// irradiance π L, so B = ρ π L; the ledger books the power that landed, shot and emitted.
     #[test]
