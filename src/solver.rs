@@ -962,14 +962,16 @@ mod tests {
         }
     }
 
+    /// The parallelogram `o + [0, 1] u + [0, 1] v` of material `m`, facing `u × v`.
+    fn quad(s: &mut Scene, m: usize, o: Vec3, u: Vec3, v: Vec3) {
+        s.add_surface("q", m, vec![o, o + u, o + u + v, o + v], vec![[0, 1, 2], [0, 2, 3]]).unwrap();
+    }
+
     /// Two facing unit plates, one emitting `emission` (radiance), one grey.
     fn plates(emission: f64) -> Model {
         let mut s = Scene::new();
         let light = s.add_material(Material { emission: Radiance(Rgb::splat(emission)), ..Material::gltf_default() });
         let grey = s.add_material(Material::gltf_default());
-        let quad = |s: &mut Scene, m, o: Vec3, u: Vec3, v: Vec3| {
-            s.add_surface("q", m, vec![o, o + u, o + u + v, o + v], vec![[0, 1, 2], [0, 2, 3]]).unwrap();
-        };
         quad(&mut s, light, Vec3::ZERO, Vec3::X, Vec3::Y);
         quad(&mut s, grey, Vec3::Z, Vec3::Y, Vec3::X);
         Model::of(&s, &MeshSettings::new(64))
@@ -1114,21 +1116,14 @@ mod tests {
         let lit_floor = {
             let mut s = Scene::new();
             let dark = s.add_material(Material { reflectance: Rgb::splat(0.2), ..Material::gltf_default() });
-            s.add_surface(
-                "floor",
-                dark,
-                vec![Vec3::ZERO, Vec3::X, Vec3::X + Vec3::Y, Vec3::Y],
-                vec![[0, 1, 2], [0, 2, 3]],
-            )
-            .unwrap();
+            quad(&mut s, dark, Vec3::ZERO, Vec3::X, Vec3::Y);
             // A faint emitter facing the floor, which has not shot yet after the light.
             let glow = s.add_material(Material {
                 reflectance: Rgb::splat(0.2),
                 emission: Radiance(Rgb::splat(0.01)),
                 ..Material::gltf_default()
             });
-            let (o, u, v) = (Vec3::new(0.4, 0.4, 0.5), Vec3::Y * 0.1, Vec3::X * 0.1);
-            s.add_surface("glow", glow, vec![o, o + u, o + u + v, o + v], vec![[0, 1, 2], [0, 2, 3]]).unwrap();
+            quad(&mut s, glow, Vec3::new(0.4, 0.4, 0.5), Vec3::Y * 0.1, Vec3::X * 0.1);
             let mut model = Model::of(&s, &MeshSettings::new(64));
             model.lights.points.push(crate::scene::PointLight {
                 node: crate::scene::Named { index: 0, name: None },
@@ -1196,8 +1191,7 @@ mod tests {
     fn the_sky_s_shot_lights_an_open_floor() {
         let mut s = Scene::new();
         let grey = s.add_material(Material { reflectance: Rgb::splat(0.5), ..Material::gltf_default() });
-        s.add_surface("floor", grey, vec![Vec3::ZERO, Vec3::X, Vec3::X + Vec3::Y, Vec3::Y], vec![[0, 1, 2], [0, 2, 3]])
-            .unwrap();
+        quad(&mut s, grey, Vec3::ZERO, Vec3::X, Vec3::Y);
         let mut model = Model::of(&s, &MeshSettings::new(32));
         model.lights.sky = Some(crate::scene::Sky::Uniform(Radiance(Rgb::ONE)));
         let mut solver = Solver::new(&model, SolverSettings::default());
@@ -1228,9 +1222,6 @@ mod tests {
         let light = s.add_material(material(Rgb::ZERO, 1.0));
         let grey = s.add_material(material(Rgb::splat(0.5), 0.0));
         let red = s.add_material(material(Rgb::new(0.8, 0.0, 0.0), 0.0));
-        let quad = |s: &mut Scene, m, o: Vec3, u: Vec3, v: Vec3| {
-            s.add_surface("q", m, vec![o, o + u, o + u + v, o + v], vec![[0, 1, 2], [0, 2, 3]]).unwrap();
-        };
         quad(&mut s, light, Vec3::ZERO, Vec3::X, Vec3::Y);
         quad(&mut s, grey, Vec3::Z, Vec3::Y, Vec3::X);
         quad(&mut s, red, Vec3::new(-0.5, 0.0, 0.0), Vec3::Y, Vec3::Z);
