@@ -105,7 +105,8 @@ mod tests {
 
     /// The sun overhead on [`occluded_floor`]: the occluder's shadow is its own square, so each
     /// floor element outside it presents its whole area and each inside it none, and the scene as
-    /// a whole presents the floor's area (the occluder takes what its shadow loses).
+    /// a whole presents the floor's area (the occluder takes what its shadow loses); the row hands
+    /// out those areas' shares.
     #[test]
     fn the_sun_overhead_lights_what_it_sees_and_shadows_the_rest() {
         let mut model = occluded_floor();
@@ -125,5 +126,14 @@ mod tests {
         let total: f64 = lit.iter().sum();
         let floor = (2.0 * f64::from(FLOOR_HALF)).powi(2);
         assert!((total - floor).abs() < 1e-9, "{total} m² against the floor's {floor}");
+        // The row hands each lit element its share of the lit area; the sun delivers E × that area.
+        let (mut rows, mut row) = (SunRows::default(), Vec::new());
+        let cov = rows.fill(&model, &SunShot { sun: 0 }, &mut row, &crate::cancel::never).expect("never");
+        assert_eq!((cov.elements, cov.escaped), (1.0, 0.0));
+        for &(j, w) in &row {
+            assert!((w - lit[j.index()] / total).abs() < 1e-15, "element {j:?}: {w}");
+        }
+        assert_eq!(row.len(), lit.iter().filter(|&&a| a > 0.0).count());
+        assert!((rows.delivered().0 - Rgb::splat(total)).map(f64::abs).max_channel() < 1e-9, "{:?}", rows.delivered());
     }
 }
