@@ -43,6 +43,13 @@ struct NearRows {
     factors: Vec<f64>,
 }
 
+impl NearRows {
+    /// The numbers it holds, as [`NEAR_CACHE_ENTRIES`] counts them.
+    fn size(&self) -> usize {
+        self.entries.len() + self.factors.len()
+    }
+}
+
 /// Per-receiver exact factors that replace the hemicube's entries, by element (`< 0`: none), and
 /// the elements that have one, in the order they were found.
 pub(super) struct Replacements {
@@ -189,7 +196,7 @@ impl RowSource<PatchShot<'_>> for HybridRows {
             }
             self.replacements.set(j, f * mesh.elements[j as usize].area / total);
         }
-        let size = rows.entries.len() + rows.factors.len();
+        let size = rows.size();
         if self.cached + size <= NEAR_CACHE_ENTRIES {
             self.cached += size;
             self.cache[p] = Some(rows);
@@ -259,7 +266,7 @@ mod tests {
         let mut hybrid = HybridRows::new(&model, 128);
         let mut first = Vec::new();
         hybrid.fill(&model, &shot, &mut first, never).expect("never");
-        let rows = hybrid.cache[p.index()].as_ref().map(|r| r.entries.len() + r.factors.len());
+        let rows = hybrid.cache[p.index()].as_ref().map(NearRows::size);
         assert_eq!(rows, Some(hybrid.cached), "cached at the first shot");
         let mut again = Vec::new();
         hybrid.fill(&model, &shot, &mut again, never).expect("never");
