@@ -531,6 +531,84 @@ pub(crate) mod tests {
         }
     }
 
+    /// A split corner takes the mean of its edge's ends: texture coordinates linear over the
+    /// input stay linear (each corner's equal to its position's), a flat surface's normals stay
+    /// its normal, and curved normals stay unit and inside the cone of the input's corners.
+    #[test]
+    fn split_corners_interpolate_their_edge_s_normals_and_texture_coordinates() {
+        let (p0, t) = quad();
+        let uv = |t: &Tri| t.v.map(|i| p0[i as usize].truncate().as_vec2());
+        for curved in [false, true] {
+            let normal = |i: u32| {
+                let q = p0[i as usize];
+                if curved {
+                    Vec3::new(q.x as f32 - 0.5, q.y as f32 - 0.5, 1.0).normalize()
+                } else {
+                    Vec3::Z
+                }
+            };
+            let input: Vec<Tri> = t.iter().map(|t| Tri::new(t.v, t.v.map(normal), 0, [uv(t), uv(t)])).collect();
+            let mut p = p0.clone();
+            let (out, _) = uniform(&mut p, &input, 0.15, usize::MAX).expect("no limit");
+            assert!(out.len() >= 64, "{} triangles", out.len());
+            let lowest = (0..4).map(|i| normal(i).z).fold(1.0f32, f32::min);
+            for t in &out {
+                for k in 0..3 {
+                    let q = p[t.v[k] as usize].truncate().as_vec2();
+                    for set in 0..2 {
+                        assert!((t.uv[set][k] - q).length() < 1e-6, "uv {} at {q}", t.uv[set][k]);
+                    }
+                    let n = t.n[k];
+                    if curved {
+                        assert!((n.length() - 1.0).abs() < 1e-5 && n.z >= lowest - 1e-6, "normal {n} at {q}");
+                    } else {
+                        assert_eq!(n, Vec3::Z, "at {q}");
+                    }
+                }
+            }
+        }
+    }
+
+    /// Each triangle counts once per element it makes.
+    #[test]
+    fn element_area_counts_each_side() {
+        let (p, t) = quad();
+        assert!((element_area(&p, &t, &|_| 1) - 1.0).abs() < 1e-15);
+        assert!((element_area(&p, &t, &|_| 2) - 2.0).abs() < 1e-15);
+    }
+
+    /// The search finds the most elements within the budget: as many as a plain bisection of
+    /// log h to machine precision between a miss and a fit finds (the count only grows as h
+    /// shrinks), for one- and two-sided input, in far fewer trials.
+    #[test]
+    fn the_budget_search_finds_the_most_elements_within_the_budget() {
+        for sides in [1usize, 2] {
+            for budget in [40, 90, 333, 700, 1000, 2500, 5000] {
+                let (p, t) = quad();
+                let count_at = |h: f64| {
+                    let mut q = p.clone();
+                    two_level(&mut q, &t, h, 4.0, budget).map(|(tris, _)| tris.len() * sides).filter(|&c| c <= budget)
+                };
+                let (mut fit, mut miss) = (4.0f64, 1e-4f64);
+                for _ in 0..60 {
+                    let mid = (fit * miss).sqrt();
+                    if count_at(mid).is_some() {
+                        fit = mid
+                    } else {
+                        miss = mid
+                    }
+                }
+                let most = count_at(fit).expect("a fit");
+                let side_count = |_: &Tri| sides;
+                let (_, tris, _, stats) =
+                    to_budget(p.clone(), t.clone(), budget, 4.0, &side_count, &crate::cancel::never).expect("never");
+                let count = tris.len() * sides;
+                assert_eq!(count, most, "{sides} sides, budget {budget} ({} trials)", stats.evaluations);
+                assert!(stats.evaluations <= 1 + BRACKET_STEPS + NARROW_STEPS);
+            }
+        }
+    }
+
     proptest! {
         #[test]
         fn random_triangle_fans_refine_conformingly(
