@@ -317,7 +317,10 @@ struct Search<'a> {
     interrupted: Interrupt<'a>,
     /// Set once `interrupted` fired: no further trial is made.
     stopped: bool,
-    /// The refinement with the most elements within the budget.
+    /// The refinement with the most elements within the budget; of equal counts the finest `h`,
+    /// so that a trial between it and `too_fine` narrows the bracket whichever way it falls (kept
+    /// at the coarser one, a fit of the same count left the bracket as it was, and the next trial
+    /// repeated it).
     best: Option<Fit>,
     /// The largest `h` whose refinement exceeded the budget.
     too_fine: Option<f64>,
@@ -326,7 +329,7 @@ struct Search<'a> {
 
 impl Search<'_> {
     /// Refines at edge length `h` and returns whether that met the budget; keeps the refinement if
-    /// it is the best so far, or `h` if it is the coarsest miss.
+    /// it is the best so far (see [`Search::best`]), or `h` if it is the coarsest miss.
     fn consider(&mut self, h: f64) -> bool {
         self.stopped |= (self.interrupted)();
         if self.stopped {
@@ -341,7 +344,7 @@ impl Search<'_> {
         });
         match fit {
             Some(f) => {
-                if self.best.as_ref().is_none_or(|b| f.count > b.count) {
+                if self.best.as_ref().is_none_or(|b| f.count >= b.count) {
                     self.best = Some(f);
                 }
                 true
@@ -577,34 +580,57 @@ pub(crate) mod tests {
         assert!((element_area(&p, &t, &|_| 2) - 2.0).abs() < 1e-15);
     }
 
-    /// The search finds the most elements within the budget: as many as a plain bisection of
-    /// log h to machine precision between a miss and a fit finds (the count only grows as h
-    /// shrinks), for one- and two-sided input, in far fewer trials.
+    /// Triangles of many sizes (a scale apart of 2^(1/8) each), so the element count as a
+    /// function of h has a step every few per cent.
+    fn many_sizes() -> (Vec<DVec3>, Vec<Tri>) {
+        let (mut p, mut tris) = (Vec::new(), Vec::new());
+        for k in 0..12u32 {
+            let (s, x) = (2f64.powf(k as f64 / 8.0), 3.0 * k as f64);
+            p.extend([DVec3::new(x, 0.0, 0.0), DVec3::new(x + s, 0.0, 0.0), DVec3::new(x + 0.3 * s, 0.8 * s, 0.0)]);
+            tris.push(Tri::new([3 * k, 3 * k + 1, 3 * k + 2], [Vec3::Z; 3], 0, [[Vec2::ZERO; 3]; 2]));
+        }
+        (p, tris)
+    }
+
+    /// The search finds the most elements within the budget, to within the bracket it narrows to:
+    /// at least as many as the finest fit that a plain bisection of log h to machine precision
+    /// finds (the count only grows as h shrinks) has at an edge length longer by twice that width.
+    /// For one- and two-sided input.
     #[test]
     fn the_budget_search_finds_the_most_elements_within_the_budget() {
-        for sides in [1usize, 2] {
-            for budget in [40, 90, 333, 700, 1000, 2500, 5000] {
-                let (p, t) = quad();
-                let count_at = |h: f64| {
-                    let mut q = p.clone();
-                    two_level(&mut q, &t, h, 4.0, budget).map(|(tris, _)| tris.len() * sides).filter(|&c| c <= budget)
-                };
-                let (mut fit, mut miss) = (4.0f64, 1e-4f64);
-                for _ in 0..60 {
-                    let mid = (fit * miss).sqrt();
-                    if count_at(mid).is_some() {
-                        fit = mid
-                    } else {
-                        miss = mid
+        for (p, t) in [quad(), many_sizes()] {
+            for sides in [1usize, 2] {
+                for budget in [40, 90, 333, 700, 1000, 2500, 5000] {
+                    let count_at = |h: f64| {
+                        let mut q = p.clone();
+                        let fine = two_level(&mut q, &t, h, 4.0, budget);
+                        fine.map(|(tris, _)| tris.len() * sides).filter(|&c| c <= budget)
+                    };
+                    let (mut fit, mut miss) = (16.0f64, 1e-4f64);
+                    for _ in 0..60 {
+                        let mid = (fit * miss).sqrt();
+                        if count_at(mid).is_some() {
+                            fit = mid
+                        } else {
+                            miss = mid
+                        }
                     }
+                    let near_most = count_at(fit * (1.0 + 2.0 * NARROW_ENOUGH)).expect("a fit");
+                    let side_count = |_: &Tri| sides;
+                    let (_, tris, _, stats) =
+                        to_budget(p.clone(), t.clone(), budget, 4.0, &side_count, &crate::cancel::never)
+                            .expect("never");
+                    let count = tris.len() * sides;
+                    assert!(
+                        count <= budget && count >= near_most,
+                        "{} input triangles, {sides} sides, budget {budget}: {count} against {near_most}, \
+                         at most {} ({} trials)",
+                        t.len(),
+                        count_at(fit).unwrap_or(0),
+                        stats.evaluations
+                    );
+                    assert!(stats.evaluations <= 1 + BRACKET_STEPS + NARROW_STEPS);
                 }
-                let most = count_at(fit).expect("a fit");
-                let side_count = |_: &Tri| sides;
-                let (_, tris, _, stats) =
-                    to_budget(p.clone(), t.clone(), budget, 4.0, &side_count, &crate::cancel::never).expect("never");
-                let count = tris.len() * sides;
-                assert_eq!(count, most, "{sides} sides, budget {budget} ({} trials)", stats.evaluations);
-                assert!(stats.evaluations <= 1 + BRACKET_STEPS + NARROW_STEPS);
             }
         }
     }
