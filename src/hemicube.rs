@@ -837,5 +837,14 @@ mod tests {
             h.render(&verts, &DrawList::flat(&tris, &ids), &ids, 1e-4, Resolution::Full, &|| true),
             Err(Interrupted)
         );
+        // A check that fires on its first look only stops one face group; the shot is still
+        // interrupted (half a row is no row).
+        let looks = std::sync::atomic::AtomicUsize::new(0);
+        let first_only = || looks.fetch_add(1, std::sync::atomic::Ordering::Relaxed) == 0;
+        assert_eq!(
+            h.render(&verts, &DrawList::flat(&tris, &ids), &ids, 1e-4, Resolution::Full, &first_only),
+            Err(Interrupted)
+        );
+        assert!(looks.into_inner() >= 2, "the other group looked and went on");
     }
 }
