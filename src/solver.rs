@@ -977,6 +977,20 @@ mod tests {
         Model::of(&s, &MeshSettings::new(64))
     }
 
+    /// The factor in use is the one asked for, or without one the scene's: more than 1 for the
+    /// plates, both of glTF's default white (ρ = [`crate::scene::MAX_REFLECTANCE`]).
+    #[test]
+    fn the_overshoot_in_use_is_the_one_asked_for_or_the_scene_s() {
+        let model = plates(1.0);
+        let omega =
+            |overshoot| Solver::new(&model, SolverSettings { overshoot, ..SolverSettings::default() }).overshoot();
+        assert_eq!(omega(Some(1.3)), 1.3);
+        assert_eq!(omega(Some(1.0)), 1.0);
+        let area: f64 = model.mesh.elements.iter().map(|e| e.area).sum();
+        let rho = model.mesh.elements.iter().fold(Rgb::ZERO, |a, e| a + e.reflectance * e.area) / area;
+        assert!(omega(None) > 1.0 && omega(None) == overshoot_for(rho).clamp(1.0, 1.9), "{}", omega(None));
+    }
+
     /// Settling is shooting: a shot limit that falls among the take-backs of over-shot power (the
     /// positive unshot power already below the threshold) stops the solve there, as anywhere else.
     #[test]
