@@ -412,6 +412,43 @@ mod tests {
         });
     }
 
+    /// Each fragment's weights are the barycentric coordinates of its pixel centre (of the
+    /// snapped vertices) and its depth is the depth plane there, to f32 rounding: the tie rule's
+    /// bias decides ownership only. Small triangles, where one unit of an edge function is a
+    /// visible share of a weight, in every vertex order.
+    #[test]
+    fn fragments_carry_the_exact_weights_and_depth_of_their_pixel_centre() {
+        let shapes = [[(0.3, 0.2), (2.1, 0.6), (0.9, 1.9)], [(4.05, 3.9), (5.6, 4.3), (4.2, 5.45)]];
+        let depths = [0.1f32, 0.9, 0.4];
+        let mut fragments = 0;
+        for shape in shapes {
+            for rot in 0..6 {
+                let idx = [[0, 1, 2], [1, 2, 0], [2, 0, 1], [0, 2, 1], [2, 1, 0], [1, 0, 2]][rot];
+                let t = idx.map(|i| ScreenVertex { z: depths[i], ..sv(shape[i].0, shape[i].1) });
+                let q = t.map(|v| v.snapped());
+                let (x, y) = (q.map(|v| v.x as f64 / ONE as f64), q.map(|v| v.y as f64 / ONE as f64));
+                let det = (x[1] - x[0]) * (y[2] - y[0]) - (x[2] - x[0]) * (y[1] - y[0]);
+                fill(&t, 8, 0..8, |fr| {
+                    fragments += 1;
+                    let (px, py) = (fr.x as f64 + 0.5, fr.y as f64 + 0.5);
+                    let l1 = ((px - x[0]) * (y[2] - y[0]) - (x[2] - x[0]) * (py - y[0])) / det;
+                    let l2 = ((x[1] - x[0]) * (py - y[0]) - (px - x[0]) * (y[1] - y[0])) / det;
+                    let want = [1.0 - l1 - l2, l1, l2];
+                    let z: f64 = (0..3).map(|k| want[k] * t[k].z as f64).sum();
+                    for k in 0..3 {
+                        assert!(
+                            (fr.lambda[k] as f64 - want[k]).abs() < 1e-6,
+                            "{rot}: λ {:?} against {want:?}",
+                            fr.lambda
+                        );
+                    }
+                    assert!((fr.z as f64 - z).abs() < 1e-6, "{rot} at ({px}, {py}): z {} against {z}", fr.z);
+                });
+            }
+        }
+        assert!(fragments >= 12, "{fragments} fragments");
+    }
+
     /// Outside means every vertex strictly outside one plane; a vertex on a plane is held by it.
     #[test]
     fn classify_names_the_planes_a_triangle_crosses() {
