@@ -977,6 +977,38 @@ mod tests {
         Model::of(&s, &MeshSettings::new(64))
     }
 
+    /// A patch's power as spread over its members: each member's radiosity channel sum (0 where
+    /// it holds none or less), their total Σ max(B A, 0), and the eye at the power centroid.
+    /// (Emitters shoot element by element, so the patch is a grey one.)
+    #[test]
+    fn a_patch_s_power_is_spread_over_its_members_and_aimed_from_its_centroid() {
+        let mut s = Scene::new();
+        let grey = s.add_material(Material::gltf_default());
+        quad(&mut s, grey, Vec3::ZERO, Vec3::X, Vec3::Y);
+        let model = Model::of(&s, &MeshSettings { elements_per_patch: 8, ..MeshSettings::new(128) });
+        let mesh = &model.mesh;
+        let mut solver = Solver::new(&model, SolverSettings::default());
+        let p = PatchId(0);
+        let members = mesh.patch_members(p).to_vec();
+        assert!(members.len() >= 3, "{} members", members.len());
+        assert_eq!(solver.spread_over_members(p), 0.0);
+        assert!(solver.member_radiosity.len() == members.len() && solver.member_radiosity.iter().all(|&b| b == 0.0));
+        // One member lit, one negative (over-shot), the rest dark.
+        for (k, &e) in members.iter().enumerate() {
+            solver.radiosity[e as usize] = Radiosity(Rgb::splat([2.0, -1.0, 0.0][k.min(2)]));
+        }
+        let first = &mesh.elements[members[0] as usize];
+        let total = solver.spread_over_members(p);
+        assert!((total - 6.0 * first.area).abs() < 1e-12, "{total}");
+        assert_eq!(solver.member_radiosity[..3], [6.0, 0.0, 0.0]);
+        // The eye: the centroid weighted by B A, here the one lit member's less the negative one's.
+        let second = &mesh.elements[members[1] as usize];
+        let (w1, w2) = (6.0 * first.area, -3.0 * second.area);
+        let want = (first.centroid * w1 + second.centroid * w2) / (w1 + w2);
+        let (eye, normal) = solver.power_centroid(p);
+        assert!(eye.distance(want) < 1e-12 && normal == mesh.patches[p.index()].normal, "{eye} against {want}");
+    }
+
     /// The factor in use is the one asked for, or without one the scene's: more than 1 for the
     /// plates, both of glTF's default white (ρ = [`crate::scene::MAX_REFLECTANCE`]).
     #[test]
@@ -1014,7 +1046,10 @@ mod tests {
     /// A later shot's eye lies in a member drawn with probability ∝ its power `B A` (and inside it).
     #[test]
     fn shot_eyes_are_drawn_by_power() {
-        let model = plates(1.0);
+        let mut s = Scene::new();
+        let light = s.add_material(Material { emission: Radiance(Rgb::ONE), ..Material::gltf_default() });
+        quad(&mut s, light, Vec3::ZERO, Vec3::X, Vec3::Y);
+        let model = Model::of(&s, &MeshSettings { elements_per_patch: 8, ..MeshSettings::new(128) });
         let mesh = &model.mesh;
         let mut solver = Solver::new(&model, SolverSettings::default());
         let p = (0..mesh.patches.len() as u32).map(PatchId).max_by_key(|&p| mesh.patch_members(p).len()).unwrap();
