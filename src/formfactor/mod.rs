@@ -278,7 +278,7 @@ pub(crate) mod tests {
     }
 
     /// A square of half-side `half` centred on the z axis at height `z`, facing +z, in `n × n` quads.
-    fn square(s: &mut Scene, material: usize, half: f32, n: u32, z: f32) {
+    pub(crate) fn square(s: &mut Scene, material: usize, half: f32, n: u32, z: f32) {
         let side = 2.0 * half;
         grid(s, material, Vec3::new(-half, -half, z), (Vec3::X * side, n), (Vec3::Y * side, n));
     }

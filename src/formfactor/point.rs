@@ -157,6 +157,35 @@ mod tests {
         assert!((cov.elements - (floor + occluder)).abs() < 1e-12 && cov.escaped == 1.0 - cov.elements);
     }
 
+    /// A point light shut in a closed box standing on the floor lights nothing: the box's faces
+    /// turn their backs to it, the floor outside is behind them, and the floor under the box,
+    /// which it would see through the gap of a ray's lift, is buried.
+    #[test]
+    fn a_point_light_shut_in_a_box_lights_nothing() {
+        use crate::formfactor::tests::{grey, grid, square};
+        let mut s = crate::scene::Scene::new();
+        let m = grey(&mut s);
+        square(&mut s, m, FLOOR_HALF, 16, 0.0);
+        let (x, y, z) = (Vec3::X, Vec3::Y, Vec3::Z);
+        let c = Vec3::new(-0.5, -0.5, 0.0);
+        // Each face's (u, v) ordered so that u × v points out.
+        for (o, u, v) in [(c, y, x), (c + z, x, y), (c, z, y), (c + x, y, z), (c, x, z), (c + y, z, x)] {
+            grid(&mut s, m, o, (u, 2), (v, 2));
+        }
+        let mut model = crate::model::Model::of(&s, &crate::mesh::MeshSettings::new(256));
+        let buried = (0..model.mesh.elements.len()).filter(|&j| model.accel.is_buried(ElementId(j as u32))).count();
+        assert!(buried >= 2 * 4 * 4, "{buried} buried: the floor under the box");
+        model.lights.points.push(PointLight {
+            node: Named { index: 0, name: None },
+            position: Vec3::new(0.1, 0.05, 0.5),
+            intensity: Rgb::splat(1.0),
+            spot: None,
+        });
+        let mut row = Vec::new();
+        let cov = PointLightRows.fill(&model, &LightShot { light: 0 }, &mut row, &crate::cancel::never).expect("never");
+        assert!(row.is_empty() && cov.elements == 0.0, "{} entries: {row:?}", row.len());
+    }
+
     /// A hard-edged cone of half-angle θ covers `2π (1 − cos θ)`, whichever way it points: the
     /// integral is taken in the cone's own frame.
     #[test]
