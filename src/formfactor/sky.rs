@@ -270,15 +270,17 @@ mod tests {
         assert!(element_rms < 1.6e-2, "element RMS {element_rms}");
         assert!(line_rms < 0.6 * element_rms, "line-mean RMS {line_rms} against {element_rms} per element");
     }
+
     /// A plate facing all but straight down under the overcast sky: its open factor is positive
     /// (a sliver of sky a milliradian wide past its horizon), but none of its rays reaches that
-    /// sliver, so every ray meets sky of weight zero. Its factor is zero, not 0/0.
+    /// sliver, so every ray meets sky of weight zero. Its factor is zero, not 0/0, and the sky's
+    /// shot lands nothing.
     #[test]
-    fn a_plate_that_sees_only_a_sliver_of_sky_gets_a_finite_factor() {
+    fn a_plate_that_sees_only_a_sliver_of_sky_gets_a_finite_factor_and_lands_nothing() {
         let mut s = Scene::new();
         let m = grey(&mut s);
         grid(&mut s, m, Vec3::ZERO, (Vec3::X, 1), (Vec3::new(0.0, 1e-3, 1.0), 1));
-        let model = crate::model::Model::of(&s, &MeshSettings::new(1));
+        let mut model = crate::model::Model::of(&s, &MeshSettings::new(1));
         let sky = Sky::Overcast(Radiance(crate::color::Rgb::ONE));
         let factors = SkyRows::default().sky_factors(&model, &sky, &crate::cancel::never).expect("never");
         assert_eq!(factors.len(), 2, "the input's own triangles");
@@ -287,5 +289,11 @@ mod tests {
             assert!(open > 0.0 && open < 1e-5, "open factor {open}");
             assert!(f.is_finite() && (0.0..=open).contains(f), "factor {f} against {open}");
         }
+        // So its shot lands nothing: all of it is accounted as escaped, and it delivers nothing.
+        let (mut rows, mut row) = (SkyRows::default(), Vec::new());
+        model.lights.sky = Some(sky);
+        let cov = rows.fill(&model, &SkyShot, &mut row, &crate::cancel::never).expect("never");
+        assert!(row.is_empty() && rows.delivered() == Power::ZERO, "{row:?}");
+        assert_eq!((cov.elements, cov.escaped), (0.0, 1.0));
     }
 }
