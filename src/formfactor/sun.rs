@@ -106,7 +106,7 @@ mod tests {
     /// The sun overhead on [`occluded_floor`]: the occluder's shadow is its own square, so each
     /// floor element outside it presents its whole area and each inside it none, and the scene as
     /// a whole presents the floor's area (the occluder takes what its shadow loses); the row hands
-    /// out those areas' shares.
+    /// out those areas' shares. A sun below the horizon of every face lands nothing.
     #[test]
     fn the_sun_overhead_lights_what_it_sees_and_shadows_the_rest() {
         let mut model = occluded_floor();
@@ -135,5 +135,11 @@ mod tests {
         }
         assert_eq!(row.len(), lit.iter().filter(|&&a| a > 0.0).count());
         assert!((rows.delivered().0 - Rgb::splat(total)).map(f64::abs).max_channel() < 1e-9, "{:?}", rows.delivered());
+        // From below the horizon of every face: nothing is lit, the shot lands nothing, and the sun
+        // delivers nothing.
+        model.lights.suns[0].direction = DVec3::Z;
+        let cov = rows.fill(&model, &SunShot { sun: 0 }, &mut row, &crate::cancel::never).expect("never");
+        assert!(row.is_empty() && rows.delivered() == Power::ZERO, "{row:?}");
+        assert_eq!((cov.elements, cov.escaped), (0.0, 1.0));
     }
 }
