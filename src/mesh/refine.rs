@@ -629,10 +629,19 @@ pub(crate) mod tests {
                         count_at(fit).unwrap_or(0),
                         stats.evaluations
                     );
-                    assert!(stats.evaluations <= 1 + BRACKET_STEPS + NARROW_STEPS);
+                    // The first guess, from the area, is a step or two from the bracket.
+                    assert!(stats.evaluations <= 3 + NARROW_STEPS, "{} trials", stats.evaluations);
                 }
             }
         }
+    }
+
+    /// An interrupted search returns no mesh.
+    #[test]
+    fn an_interrupted_budget_search_stops() {
+        let (p, t) = quad();
+        let side_count = |_: &Tri| 1;
+        assert!(to_budget(p, t, 1000, 4.0, &side_count, &|| true).is_err());
     }
 
     proptest! {
