@@ -240,25 +240,36 @@ mod tests {
         let steep: Vec<Rgb> = m.elements.iter().map(|e| Rgb::splat((e.centroid.x - 0.1).max(0.0) * 10.0)).collect();
         assert!(corner_values(&steep).iter().all(|v| v.r >= 0.0 && v.is_finite()));
     }
-    /// Three triangles in a row, the middle one sharing a vertex with each of the others and all
-    /// three centroids on one line: the middle one's neighbours fix no gradient across that line,
-    /// so it keeps its own value, which its apex (no other element's corner) shows exactly.
+    /// Three triangles in a row, the middle one sharing a vertex with each of the others and the
+    /// three centroids on one line, exactly or to within 1e-5 rad, along a diagonal of the
+    /// element's tangent frame (where the fit's two diagonal terms are equal): the middle one's
+    /// neighbours fix no gradient across that line, so it keeps its own value, which its apex (no
+    /// other element's corner) shows exactly. The values are not linear along the line, so a
+    /// gradient fitted to them anyway would be mostly noise across it.
     #[test]
     fn an_element_whose_neighbours_lie_on_a_line_keeps_its_value() {
-        let mut s = crate::scene::Scene::new();
-        let m = crate::formfactor::tests::grey(&mut s);
-        let p = [(0.0, 0.0), (1.0, 0.0), (0.5, 1.0), (-2.0, 0.0), (-1.0, 1.0), (3.0, 0.0), (2.0, 1.0)];
-        let p = p.iter().map(|&(x, y)| glam::Vec3::new(x, y, 0.0)).collect();
-        s.add_surface("row", m, p, vec![[0, 1, 2], [3, 0, 4], [1, 5, 6]]).expect("in-range indices");
-        let mesh = Mesh::build(&s, &MeshSettings::new(2));
-        assert_eq!(mesh.elements.len(), 3, "the input's own triangles");
-        assert!(mesh.elements.iter().all(|e| (e.centroid.y - 1.0 / 3.0).abs() < 1e-12));
-        let values: Vec<Radiosity> = mesh.elements.iter().map(|e| Radiosity(Rgb::splat(e.centroid.x + 1.0))).collect();
-        let shown = Shading::new(&mesh, &[false; 3]).corner_values(&mesh, &values);
-        assert!(shown.iter().all(|v| v.0.is_finite()));
-        let (e, el) = mesh.elements.iter().enumerate().find(|(_, e)| e.centroid.x.abs() < 1.0).expect("the middle one");
-        let k = (0..3).find(|&k| mesh.positions[mesh.faces[el.face as usize].v[k] as usize].y > 0.5).expect("apex");
-        let apex = shown[mesh.corner_group[3 * e + k] as usize].0;
-        assert!((apex.r - values[e].0.r).abs() < 1e-12, "apex {apex:?} against {:?}", values[e].0);
+        let (t1, t2) = glam::DVec3::Z.any_orthonormal_pair();
+        let (along, across) = ((t1 + t2) / 2f64.sqrt(), (t2 - t1) / 2f64.sqrt());
+        for tilt in [0.0, 4.5e-5] {
+            let mut s = crate::scene::Scene::new();
+            let m = crate::formfactor::tests::grey(&mut s);
+            let p = [(0.0, 0.0), (1.0, 0.0), (0.5, 1.0), (-2.0, 0.0), (-1.0, 1.0), (3.0, 0.0), (2.0, 1.0 + tilt)];
+            let p = p.iter().map(|&(x, y)| (along * x + across * y).as_vec3()).collect();
+            s.add_surface("row", m, p, vec![[0, 1, 2], [3, 0, 4], [1, 5, 6]]).expect("in-range indices");
+            let mesh = Mesh::build(&s, &MeshSettings::new(2));
+            assert_eq!(mesh.elements.len(), 3, "the input's own triangles");
+            assert!(mesh.elements.iter().all(|e| e.normal.dot(DVec3::Z) > 0.999_999));
+            let at = |e: &crate::mesh::Element| e.centroid.dot(along);
+            let value = |x: f64| Rgb::splat([1.0, 2.0, 5.0][usize::from(x > -0.5) + usize::from(x > 1.5)]);
+            let values: Vec<Radiosity> = mesh.elements.iter().map(|e| Radiosity(value(at(e)))).collect();
+            let shown = Shading::new(&mesh, &[false; 3]).corner_values(&mesh, &values);
+            assert!(shown.iter().all(|v| v.0.is_finite()));
+            let (e, el) = mesh.elements.iter().enumerate().find(|(_, e)| at(e).abs() < 1.0).expect("the middle one");
+            let apex = (0..3)
+                .find(|&k| mesh.positions[mesh.faces[el.face as usize].v[k] as usize].dot(across) > 0.5)
+                .expect("apex");
+            let shown = shown[mesh.corner_group[3 * e + apex] as usize].0;
+            assert!((shown.r - 2.0).abs() < 1e-9, "tilt {tilt}: apex {shown:?}");
+        }
     }
 }
