@@ -1046,10 +1046,7 @@ mod tests {
     /// A later shot's eye lies in a member drawn with probability ∝ its power `B A` (and inside it).
     #[test]
     fn shot_eyes_are_drawn_by_power() {
-        let mut s = Scene::new();
-        let light = s.add_material(Material { emission: Radiance(Rgb::ONE), ..Material::gltf_default() });
-        quad(&mut s, light, Vec3::ZERO, Vec3::X, Vec3::Y);
-        let model = Model::of(&s, &MeshSettings { elements_per_patch: 8, ..MeshSettings::new(128) });
+        let model = plates(1.0);
         let mesh = &model.mesh;
         let mut solver = Solver::new(&model, SolverSettings::default());
         let p = (0..mesh.patches.len() as u32).map(PatchId).max_by_key(|&p| mesh.patch_members(p).len()).unwrap();
