@@ -280,6 +280,7 @@ pub fn to_budget(
         interrupted,
         stopped: false,
         best: None,
+        finest_fit: None,
         too_fine: None,
         stats: RefineStats::default(),
     };
@@ -317,11 +318,13 @@ struct Search<'a> {
     interrupted: Interrupt<'a>,
     /// Set once `interrupted` fired: no further trial is made.
     stopped: bool,
-    /// The refinement with the most elements within the budget; of equal counts the finest `h`,
-    /// so that a trial between it and `too_fine` narrows the bracket whichever way it falls (kept
-    /// at the coarser one, a fit of the same count left the bracket as it was, and the next trial
-    /// repeated it).
+    /// The refinement with the most elements within the budget (of equal counts the first found,
+    /// the coarsest: its patches, refined to `h × patch_scale`, are the largest).
     best: Option<Fit>,
+    /// The smallest `h` that met the budget: the bracket's coarse end. Not `best`'s `h`: a fit of
+    /// the same count between that and `too_fine` must still narrow the bracket, or the next
+    /// trial repeats it.
+    finest_fit: Option<f64>,
     /// The largest `h` whose refinement exceeded the budget.
     too_fine: Option<f64>,
     stats: RefineStats,
@@ -329,7 +332,7 @@ struct Search<'a> {
 
 impl Search<'_> {
     /// Refines at edge length `h` and returns whether that met the budget; keeps the refinement if
-    /// it is the best so far (see [`Search::best`]), or `h` if it is the coarsest miss.
+    /// it is the best so far, or `h` if it is the coarsest miss.
     fn consider(&mut self, h: f64) -> bool {
         self.stopped |= (self.interrupted)();
         if self.stopped {
@@ -344,7 +347,8 @@ impl Search<'_> {
         });
         match fit {
             Some(f) => {
-                if self.best.as_ref().is_none_or(|b| f.count >= b.count) {
+                self.finest_fit = Some(self.finest_fit.map_or(h, |g| g.min(h)));
+                if self.best.as_ref().is_none_or(|b| f.count > b.count) {
                     self.best = Some(f);
                 }
                 true
@@ -363,7 +367,7 @@ impl Search<'_> {
     fn bracket(&mut self, mut h: f64) {
         let mut fits = self.consider(h);
         for _ in 0..BRACKET_STEPS {
-            if self.stopped || (self.best.is_some() && self.too_fine.is_some()) {
+            if self.stopped || (self.finest_fit.is_some() && self.too_fine.is_some()) {
                 break;
             }
             h = if fits { h / STEP } else { h * STEP };
@@ -371,12 +375,12 @@ impl Search<'_> {
         }
     }
 
-    /// Tries the geometric mean of the best fit's `h` and the coarsest miss, again and again (at
+    /// Tries the geometric mean of the finest fit and the coarsest miss, again and again (at
     /// most [`NARROW_STEPS`] times), until they are within [`NARROW_ENOUGH`] of each other or a fit
     /// meets the budget exactly.
     fn narrow(&mut self) {
         for _ in 0..NARROW_STEPS {
-            let (Some(hi), Some(lo)) = (self.best.as_ref().map(|b| b.h), self.too_fine) else {
+            let (Some(hi), Some(lo)) = (self.finest_fit, self.too_fine) else {
                 break;
             };
             if self.stopped
