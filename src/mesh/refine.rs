@@ -318,8 +318,7 @@ struct Search<'a> {
     interrupted: Interrupt<'a>,
     /// Set once `interrupted` fired: no further trial is made.
     stopped: bool,
-    /// The refinement with the most elements within the budget (of equal counts the first found,
-    /// the coarsest: its patches, refined to `h × patch_scale`, are the largest).
+    /// The refinement with the most elements within the budget (of equal counts the first found).
     best: Option<Fit>,
     /// The smallest `h` that met the budget: the bracket's coarse end. Not `best`'s `h`: a fit of
     /// the same count between that and `too_fine` must still narrow the bracket, or the next
@@ -347,7 +346,9 @@ impl Search<'_> {
         });
         match fit {
             Some(f) => {
-                self.finest_fit = Some(self.finest_fit.map_or(h, |g| g.min(h)));
+                // Each fit is finer than every earlier one: the bracketing goes finer after a fit,
+                // and the narrowing tries between the finest fit and a miss.
+                self.finest_fit = Some(h);
                 if self.best.as_ref().is_none_or(|b| f.count > b.count) {
                     self.best = Some(f);
                 }
