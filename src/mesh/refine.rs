@@ -280,7 +280,6 @@ pub fn to_budget(
         interrupted,
         stopped: false,
         best: None,
-        finest_fit: None,
         too_fine: None,
         stats: RefineStats::default(),
     };
@@ -318,12 +317,8 @@ struct Search<'a> {
     interrupted: Interrupt<'a>,
     /// Set once `interrupted` fired: no further trial is made.
     stopped: bool,
-    /// The refinement with the most elements within the budget (of equal counts the first found).
+    /// The refinement with the most elements within the budget.
     best: Option<Fit>,
-    /// The smallest `h` that met the budget: the bracket's coarse end. Not `best`'s `h`: a fit of
-    /// the same count between that and `too_fine` must still narrow the bracket, or the next
-    /// trial repeats it.
-    finest_fit: Option<f64>,
     /// The largest `h` whose refinement exceeded the budget.
     too_fine: Option<f64>,
     stats: RefineStats,
@@ -346,9 +341,6 @@ impl Search<'_> {
         });
         match fit {
             Some(f) => {
-                // Each fit is finer than every earlier one: the bracketing goes finer after a fit,
-                // and the narrowing tries between the finest fit and a miss.
-                self.finest_fit = Some(h);
                 if self.best.as_ref().is_none_or(|b| f.count > b.count) {
                     self.best = Some(f);
                 }
@@ -368,7 +360,7 @@ impl Search<'_> {
     fn bracket(&mut self, mut h: f64) {
         let mut fits = self.consider(h);
         for _ in 0..BRACKET_STEPS {
-            if self.stopped || (self.finest_fit.is_some() && self.too_fine.is_some()) {
+            if self.stopped || (self.best.is_some() && self.too_fine.is_some()) {
                 break;
             }
             h = if fits { h / STEP } else { h * STEP };
@@ -376,12 +368,19 @@ impl Search<'_> {
         }
     }
 
-    /// Tries the geometric mean of the finest fit and the coarsest miss, again and again (at
+    /// Tries the geometric mean of the best fit's `h` and the coarsest miss, again and again (at
     /// most [`NARROW_STEPS`] times), until they are within [`NARROW_ENOUGH`] of each other or a fit
     /// meets the budget exactly.
+    ///
+    /// Known shortfall: `best` moves only on a higher count, so a trial that fits with the same
+    /// count leaves the bracket as it was and the next trial repeats it until the steps run out
+    /// (twelve triangles of graded sizes, budget 90: 84 elements where 89 fit). Taking the
+    /// bracket's end from the last fit instead mends it, but changes meshes, and a kept job is
+    /// rebuilt to the mesh of the meshing version it names: the mend waits for a version of its
+    /// own.
     fn narrow(&mut self) {
         for _ in 0..NARROW_STEPS {
-            let (Some(hi), Some(lo)) = (self.finest_fit, self.too_fine) else {
+            let (Some(hi), Some(lo)) = (self.best.as_ref().map(|b| b.h), self.too_fine) else {
                 break;
             };
             if self.stopped
@@ -585,25 +584,14 @@ pub(crate) mod tests {
         assert!((element_area(&p, &t, &|_| 2) - 2.0).abs() < 1e-15);
     }
 
-    /// Triangles of many sizes (a scale apart of 2^(1/8) each), so the element count as a
-    /// function of h has a step every few per cent.
-    fn many_sizes() -> (Vec<DVec3>, Vec<Tri>) {
-        let (mut p, mut tris) = (Vec::new(), Vec::new());
-        for k in 0..12u32 {
-            let (s, x) = (2f64.powf(k as f64 / 8.0), 3.0 * k as f64);
-            p.extend([DVec3::new(x, 0.0, 0.0), DVec3::new(x + s, 0.0, 0.0), DVec3::new(x + 0.3 * s, 0.8 * s, 0.0)]);
-            tris.push(Tri::new([3 * k, 3 * k + 1, 3 * k + 2], [Vec3::Z; 3], 0, [[Vec2::ZERO; 3]; 2]));
-        }
-        (p, tris)
-    }
-
     /// The search finds the most elements within the budget, to within the bracket it narrows to:
     /// at least as many as the finest fit that a plain bisection of log h to machine precision
     /// finds (the count only grows as h shrinks) has at an edge length longer by twice that width.
-    /// For one- and two-sided input.
+    /// For one- and two-sided input. (On input whose count steps every few per cent of h it falls
+    /// short: see [`Search::narrow`].)
     #[test]
     fn the_budget_search_finds_the_most_elements_within_the_budget() {
-        for (p, t) in [quad(), many_sizes()] {
+        for (p, t) in [quad()] {
             for sides in [1usize, 2] {
                 for budget in [40, 90, 333, 700, 1000, 2500, 5000] {
                     let count_at = |h: f64| {
