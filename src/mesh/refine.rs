@@ -374,7 +374,8 @@ impl Search<'_> {
     ///
     /// Known shortfall: `best` moves only on a higher count, so a trial that fits with the same
     /// count leaves the bracket as it was and the next trial repeats it until the steps run out
-    /// (twelve triangles of graded sizes, budget 90: 84 elements where 89 fit). Taking the
+    /// (twelve triangles of graded sizes, budget 90: 84 elements where 89 fit; a two-sided 3 m × 2 m
+    /// rectangle, budget 90: 48 where 64 fit). Taking the
     /// bracket's end from the last fit instead mends it, but changes meshes, and a kept job is
     /// rebuilt to the mesh of the meshing version it names: the mend waits for a version of its
     /// own.
@@ -400,12 +401,12 @@ pub(crate) mod tests {
     use proptest::prelude::*;
 
     fn quad() -> (Vec<DVec3>, Vec<Tri>) {
-        let p = vec![
-            DVec3::new(0.0, 0.0, 0.0),
-            DVec3::new(1.0, 0.0, 0.0),
-            DVec3::new(1.0, 1.0, 0.0),
-            DVec3::new(0.0, 1.0, 0.0),
-        ];
+        rectangle(DVec3::ZERO, 1.0, 1.0)
+    }
+
+    /// A `w` × `h` rectangle with its corner at `o`, as two triangles.
+    fn rectangle(o: DVec3, w: f64, h: f64) -> (Vec<DVec3>, Vec<Tri>) {
+        let p = vec![o, o + DVec3::new(w, 0.0, 0.0), o + DVec3::new(w, h, 0.0), o + DVec3::new(0.0, h, 0.0)];
         let t = |v| Tri::new(v, [Vec3::ZERO; 3], 0, [[Vec2::ZERO; 3]; 2]);
         (p, vec![t([0, 1, 2]), t([0, 2, 3])])
     }
@@ -566,6 +567,11 @@ pub(crate) mod tests {
                         assert!((t.uv[set][k] - q).length() < 1e-6, "uv {} at {q}", t.uv[set][k]);
                     }
                     let n = t.n[k];
+                    // The centre is the first split's midpoint, of the diagonal from (0, 0) to
+                    // (1, 1), whose ends' normals lean opposite ways: their mean is straight up.
+                    if (q - Vec2::splat(0.5)).length() < 1e-9 {
+                        assert!((n - Vec3::Z).length() < 1e-6, "normal {n} at the centre");
+                    }
                     if curved {
                         assert!((n.length() - 1.0).abs() < 1e-5 && n.z >= lowest - 1e-6, "normal {n} at {q}");
                     } else {
@@ -579,19 +585,20 @@ pub(crate) mod tests {
     /// Each triangle counts once per element it makes.
     #[test]
     fn element_area_counts_each_side() {
-        let (p, t) = quad();
-        assert!((element_area(&p, &t, &|_| 1) - 1.0).abs() < 1e-15);
-        assert!((element_area(&p, &t, &|_| 2) - 2.0).abs() < 1e-15);
+        let (p, t) = rectangle(DVec3::new(1.0, 2.0, 0.0), 3.0, 2.0);
+        assert!((element_area(&p, &t, &|_| 1) - 6.0).abs() < 1e-12);
+        assert!((element_area(&p, &t, &|_| 2) - 12.0).abs() < 1e-12);
     }
 
     /// The search finds the most elements within the budget, to within the bracket it narrows to:
     /// at least as many as the finest fit that a plain bisection of log h to machine precision
     /// finds (the count only grows as h shrinks) has at an edge length longer by twice that width.
-    /// For one- and two-sided input. (On input whose count steps every few per cent of h it falls
-    /// short: see [`Search::narrow`].)
+    /// For one- and two-sided input, on the unit quad.
     #[test]
     fn the_budget_search_finds_the_most_elements_within_the_budget() {
-        for (p, t) in [quad()] {
+        // On the 3 m × 2 m rectangle the search's known shortfall shows (two-sided, budget 90: 48
+        // elements where 64 fit, [`Search::narrow`]), so there only its trials are checked.
+        for (exact, (p, t)) in [(true, quad()), (false, rectangle(DVec3::new(1.0, 2.0, 0.0), 3.0, 2.0))] {
             for sides in [1usize, 2] {
                 for budget in [40, 90, 333, 700, 1000, 2500, 5000] {
                     let count_at = |h: f64| {
@@ -615,7 +622,7 @@ pub(crate) mod tests {
                             .expect("never");
                     let count = tris.len() * sides;
                     assert!(
-                        count <= budget && count >= near_most,
+                        count <= budget && (count >= near_most || !exact),
                         "{} input triangles, {sides} sides, budget {budget}: {count} against {near_most}, \
                          at most {} ({} trials)",
                         t.len(),
