@@ -585,7 +585,7 @@ pub(crate) mod tests {
     /// Each triangle counts once per element it makes.
     #[test]
     fn element_area_counts_each_side() {
-        let (p, t) = rectangle(DVec3::new(1.0, 2.0, 0.0), 3.0, 2.0);
+        let (p, t) = rectangle(DVec3::new(0.5, 3.0, 0.0), 3.0, 2.0);
         assert!((element_area(&p, &t, &|_| 1) - 6.0).abs() < 1e-12);
         assert!((element_area(&p, &t, &|_| 2) - 12.0).abs() < 1e-12);
     }
@@ -598,7 +598,7 @@ pub(crate) mod tests {
     fn the_budget_search_finds_the_most_elements_within_the_budget() {
         // On the 3 m × 2 m rectangle the search's known shortfall shows (two-sided, budget 90: 48
         // elements where 64 fit, [`Search::narrow`]), so there only its trials are checked.
-        for (exact, (p, t)) in [(true, quad()), (false, rectangle(DVec3::new(1.0, 2.0, 0.0), 3.0, 2.0))] {
+        for (exact, (p, t)) in [(true, quad()), (false, rectangle(DVec3::new(0.5, 3.0, 0.0), 3.0, 2.0))] {
             for sides in [1usize, 2] {
                 for budget in [40, 90, 333, 700, 1000, 2500, 5000] {
                     let count_at = |h: f64| {
