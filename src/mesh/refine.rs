@@ -374,11 +374,10 @@ impl Search<'_> {
     ///
     /// Known shortfall: `best` moves only on a higher count, so a trial that fits with the same
     /// count leaves the bracket as it was and the next trial repeats it until the steps run out
-    /// (twelve triangles of graded sizes, budget 90: 84 elements where 89 fit; a two-sided 3 m × 2 m
-    /// rectangle, budget 90: 48 where 64 fit). Taking the
-    /// bracket's end from the last fit instead mends it, but changes meshes, and a kept job is
-    /// rebuilt to the mesh of the meshing version it names: the mend waits for a version of its
-    /// own.
+    /// (twelve triangles of graded sizes, budget 90: 84 elements where 89 fit; a two-sided
+    /// 3 m × 2 m rectangle, budget 90: 48 where 64 fit). Taking the bracket's end from the last
+    /// fit instead mends it, but changes meshes, and a kept job is rebuilt to the mesh of the
+    /// meshing version it names: the mend waits for a version of its own.
     fn narrow(&mut self) {
         for _ in 0..NARROW_STEPS {
             let (Some(hi), Some(lo)) = (self.best.as_ref().map(|b| b.h), self.too_fine) else {
