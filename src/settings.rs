@@ -110,15 +110,16 @@ pub struct Settings {
     /// Meshing rules, by version: 1 cuts the input where surfaces meet; 2 also along the hard
     /// shadows of suns and point lights; 3 also along the outlines of covers (a light panel just
     /// below the ceiling); 4 also along the penumbrae of strong area lights; 5 as 4, with cuts
-    /// that survive degenerate input and adaptive meshes without penumbra lines (4 and 5 are not
-    /// yet the default) [default: 3]. The settings in force name the
+    /// that survive degenerate input and adaptive meshes without penumbra lines; 6 as 5, with a
+    /// search for the element budget's edge length that no longer stops short of it (4 to 6 are
+    /// not yet the default) [default: 3]. The settings in force name the
     /// version, so a kept job is rebuilt to the mesh it was solved on by any later server.
     #[arg(long)]
     pub meshing: Option<u32>,
 }
 
 /// The latest meshing rules ([`Settings::meshing`]).
-pub const MESHING: u32 = 5;
+pub const MESHING: u32 = 6;
 
 /// The meshing rules a job gets when it names none. Version 5's penumbra lines bring the Cornell
 /// box closer to the path tracer (and pass the reference-solver and sliver-twin checks that
@@ -360,6 +361,11 @@ impl Settings {
             covers: self.meshing.unwrap_or(DEFAULT_MESHING) >= 3,
             penumbrae: self.meshing.unwrap_or(DEFAULT_MESHING) >= 4,
             robust_cuts: self.meshing.unwrap_or(DEFAULT_MESHING) >= 5,
+            narrowing: if self.meshing.unwrap_or(DEFAULT_MESHING) >= 6 {
+                crate::mesh::refine::Narrowing::FinestFit
+            } else {
+                crate::mesh::refine::Narrowing::MostElements
+            },
             ..crate::mesh::MeshSettings::new(self.element_budget())
         }
     }
@@ -595,6 +601,23 @@ mod tests {
             }
         }
         assert_eq!(<Cli as clap::Parser>::try_parse_from(&args).unwrap().s, s);
+    }
+
+    /// Each meshing version adds one rule to the one before, and a job that names none gets
+    /// [`DEFAULT_MESHING`]'s: a version's mesh must not change under a kept job.
+    #[test]
+    fn each_meshing_version_adds_its_rule() {
+        use crate::mesh::refine::Narrowing;
+        let rules = |meshing| {
+            let m = Settings { meshing, ..Settings::default() }.uniform_mesh();
+            [m.shadows, m.covers, m.penumbrae, m.robust_cuts, m.narrowing == Narrowing::FinestFit]
+        };
+        for v in 1..=MESHING {
+            let on = rules(Some(v));
+            let expected: Vec<bool> = (2..=MESHING).map(|rule| v >= rule).collect();
+            assert_eq!(on.to_vec(), expected, "version {v}");
+        }
+        assert_eq!(rules(None), rules(Some(DEFAULT_MESHING)));
     }
 
     #[test]

@@ -210,6 +210,8 @@ pub struct MeshSettings {
     /// Clip cut segments strictly and give up on a region's shadow lines, not the scene's, where
     /// they cannot be triangulated ([`contact::CutRules::robust`]; meshing version 5 and later).
     pub robust_cuts: bool,
+    /// How the search for the element budget's edge length narrows ([`refine::Narrowing`]).
+    pub narrowing: refine::Narrowing,
 }
 
 /// An emitting input triangle casts penumbra lines from its corners if it emits at least this
@@ -247,6 +249,7 @@ impl MeshSettings {
             covers: true,
             penumbrae: false,
             robust_cuts: false,
+            narrowing: refine::Narrowing::MostElements,
         }
     }
 }
@@ -385,7 +388,15 @@ impl Mesh {
             }
             // Each bisection halves an area: k elements per patch means patch edges √k times longer.
             let scale = (settings.elements_per_patch.max(1) as f64).sqrt();
-            refine::to_budget(positions, tris, settings.max_elements, scale, &|t| side_count(t), interrupted)?
+            refine::to_budget(
+                positions,
+                tris,
+                settings.max_elements,
+                scale,
+                &|t| side_count(t),
+                settings.narrowing,
+                interrupted,
+            )?
         };
         if interrupted() {
             return Err(Interrupted);

@@ -260,15 +260,31 @@ const NARROW_ENOUGH: f64 = 1e-3;
 /// (infinite if none fitted) and the search's counts.
 pub type Refined = (Vec<DVec3>, Vec<Tri>, f64, RefineStats);
 
+/// Which fit bounds the bracket [`to_budget`] narrows from above (its other end is the coarsest
+/// miss). Both keep the refinement with the most elements.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Narrowing {
+    /// The fit with the most elements (meshing versions 1 to 5). A trial that fits with no more
+    /// elements leaves the bracket as it was, so the next trial repeats it until the steps run
+    /// out and the search can stop short (a two-sided 3 m × 2 m rectangle, budget 90: 48
+    /// elements where 64 fit). Kept so that a kept job is rebuilt to the mesh it was solved on.
+    MostElements,
+    /// The finest fit, the smallest `h` that met the budget (meshing version 6 and later): every
+    /// trial shrinks the bracket.
+    FinestFit,
+}
+
 /// Finds the edge length whose [`two_level`] refinement gives the most elements not above `budget`
-/// (elements per triangle from `sides`), by bracketing and bisection on log h. The input must have
-/// fewer elements than the budget. `interrupted` is polled before each trial refinement.
+/// (elements per triangle from `sides`), by bracketing and bisection on log h, the bracket's upper
+/// end chosen by `narrowing`. The input must have fewer elements than the budget. `interrupted` is
+/// polled before each trial refinement.
 pub fn to_budget(
     positions: Vec<DVec3>,
     input: Vec<Tri>,
     budget: usize,
     patch_scale: f64,
     sides: &dyn Fn(&Tri) -> usize,
+    narrowing: Narrowing,
     interrupted: Interrupt<'_>,
 ) -> Result<Refined, Interrupted> {
     let mut search = Search {
@@ -277,9 +293,11 @@ pub fn to_budget(
         budget,
         patch_scale,
         sides,
+        narrowing,
         interrupted,
         stopped: false,
         best: None,
+        finest_fit: None,
         too_fine: None,
         stats: RefineStats::default(),
     };
@@ -314,11 +332,14 @@ struct Search<'a> {
     budget: usize,
     patch_scale: f64,
     sides: &'a dyn Fn(&Tri) -> usize,
+    narrowing: Narrowing,
     interrupted: Interrupt<'a>,
     /// Set once `interrupted` fired: no further trial is made.
     stopped: bool,
     /// The refinement with the most elements within the budget.
     best: Option<Fit>,
+    /// The smallest `h` whose refinement met the budget.
+    finest_fit: Option<f64>,
     /// The largest `h` whose refinement exceeded the budget.
     too_fine: Option<f64>,
     stats: RefineStats,
@@ -341,6 +362,9 @@ impl Search<'_> {
         });
         match fit {
             Some(f) => {
+                if self.finest_fit.is_none_or(|t| h < t) {
+                    self.finest_fit = Some(h);
+                }
                 if self.best.as_ref().is_none_or(|b| f.count > b.count) {
                     self.best = Some(f);
                 }
@@ -368,19 +392,16 @@ impl Search<'_> {
         }
     }
 
-    /// Tries the geometric mean of the best fit's `h` and the coarsest miss, again and again (at
-    /// most [`NARROW_STEPS`] times), until they are within [`NARROW_ENOUGH`] of each other or a fit
-    /// meets the budget exactly.
-    ///
-    /// Known shortfall: `best` moves only on a higher count, so a trial that fits with the same
-    /// count leaves the bracket as it was and the next trial repeats it until the steps run out
-    /// (twelve triangles of graded sizes, budget 90: 84 elements where 89 fit; a two-sided
-    /// 3 m × 2 m rectangle, budget 90: 48 where 64 fit). Taking the bracket's end from the last
-    /// fit instead mends it, but changes meshes, and a kept job is rebuilt to the mesh of the
-    /// meshing version it names: the mend waits for a version of its own.
+    /// Tries the geometric mean of the bracket's ends (the fit [`Narrowing`] names and the coarsest
+    /// miss), again and again (at most [`NARROW_STEPS`] times), until they are within
+    /// [`NARROW_ENOUGH`] of each other or a fit meets the budget exactly.
     fn narrow(&mut self) {
         for _ in 0..NARROW_STEPS {
-            let (Some(hi), Some(lo)) = (self.best.as_ref().map(|b| b.h), self.too_fine) else {
+            let fit = match self.narrowing {
+                Narrowing::MostElements => self.best.as_ref().map(|b| b.h),
+                Narrowing::FinestFit => self.finest_fit,
+            };
+            let (Some(hi), Some(lo)) = (fit, self.too_fine) else {
                 break;
             };
             if self.stopped
@@ -589,20 +610,37 @@ pub(crate) mod tests {
         assert!((element_area(&p, &t, &|_| 2) - 12.0).abs() < 1e-12);
     }
 
+    /// Twelve right triangles apart from each other, their legs 2^(k/8) m for k = 0 … 11: a
+    /// refinement's count grows by many small steps as h shrinks.
+    fn many_sizes() -> (Vec<DVec3>, Vec<Tri>) {
+        let mut p = Vec::new();
+        let mut t = Vec::new();
+        for k in 0..12u32 {
+            let (o, leg) = (DVec3::new(3.0 * f64::from(k), 0.0, 0.0), 2f64.powf(f64::from(k) / 8.0));
+            p.extend([o, o + DVec3::X * leg, o + DVec3::Y * leg]);
+            t.push(Tri::new([3 * k, 3 * k + 1, 3 * k + 2], [Vec3::ZERO; 3], 0, [[Vec2::ZERO; 3]; 2]));
+        }
+        (p, t)
+    }
+
     /// The search finds the most elements within the budget, to within the bracket it narrows to:
     /// at least as many as the finest fit that a plain bisection of log h to machine precision
     /// finds (the count only grows as h shrinks) has at an edge length longer by twice that width.
-    /// For one- and two-sided input, on the unit quad.
+    /// For one- and two-sided input, on the unit quad, an offset rectangle and graded triangles;
+    /// [`Narrowing::MostElements`] falls short on the rectangle (pinned below).
     #[test]
     fn the_budget_search_finds_the_most_elements_within_the_budget() {
-        // On the 3 m × 2 m rectangle the search's known shortfall shows (two-sided, budget 90: 48
-        // elements where 64 fit, [`Search::narrow`]), so there only its trials are checked.
-        for (exact, (p, t)) in [(true, quad()), (false, rectangle(DVec3::new(0.5, 3.0, 0.0), 3.0, 2.0))] {
+        let inputs = [quad(), rectangle(DVec3::new(0.5, 3.0, 0.0), 3.0, 2.0), many_sizes()];
+        for (narrowing, (input, (p, t))) in [Narrowing::FinestFit, Narrowing::MostElements]
+            .into_iter()
+            .flat_map(|n| inputs.iter().enumerate().map(move |i| (n, i)))
+        {
+            let exact = narrowing == Narrowing::FinestFit || input != 1;
             for sides in [1usize, 2] {
                 for budget in [40, 90, 333, 700, 1000, 2500, 5000] {
                     let count_at = |h: f64| {
                         let mut q = p.clone();
-                        let fine = two_level(&mut q, &t, h, 4.0, budget);
+                        let fine = two_level(&mut q, t, h, 4.0, budget);
                         fine.map(|(tris, _)| tris.len() * sides).filter(|&c| c <= budget)
                     };
                     let (mut fit, mut miss) = (16.0f64, 1e-4f64);
@@ -617,13 +655,13 @@ pub(crate) mod tests {
                     let near_most = count_at(fit * (1.0 + 2.0 * NARROW_ENOUGH)).expect("a fit");
                     let side_count = |_: &Tri| sides;
                     let (_, tris, _, stats) =
-                        to_budget(p.clone(), t.clone(), budget, 4.0, &side_count, &crate::cancel::never)
+                        to_budget(p.clone(), t.clone(), budget, 4.0, &side_count, narrowing, &crate::cancel::never)
                             .expect("never");
                     let count = tris.len() * sides;
                     assert!(
                         count <= budget && (count >= near_most || !exact),
-                        "{} input triangles, {sides} sides, budget {budget}: {count} against {near_most}, \
-                         at most {} ({} trials)",
+                        "{narrowing:?}, {} input triangles, {sides} sides, budget {budget}: {count} against \
+                         {near_most}, at most {} ({} trials)",
                         t.len(),
                         count_at(fit).unwrap_or(0),
                         stats.evaluations
@@ -635,12 +673,28 @@ pub(crate) mod tests {
         }
     }
 
+    /// [`Narrowing::MostElements`] keeps the meshes of meshing versions 1 to 5, shortfall and
+    /// all (a kept job is rebuilt to the mesh it was solved on): the count its doc gives, and
+    /// what [`Narrowing::FinestFit`] finds instead.
+    #[test]
+    fn the_most_elements_narrowing_keeps_its_shortfall() {
+        let (p, t) = rectangle(DVec3::new(0.5, 3.0, 0.0), 3.0, 2.0);
+        let two_sided = |_: &Tri| 2;
+        let count = |narrowing| {
+            let refined = to_budget(p.clone(), t.clone(), 90, 4.0, &two_sided, narrowing, &crate::cancel::never);
+            refined.expect("never").1.len() * 2
+        };
+        assert_eq!((count(Narrowing::MostElements), count(Narrowing::FinestFit)), (48, 64));
+    }
+
     /// An interrupted search returns no mesh.
     #[test]
     fn an_interrupted_budget_search_stops() {
         let (p, t) = quad();
         let side_count = |_: &Tri| 1;
-        assert!(to_budget(p, t, 1000, 4.0, &side_count, &|| true).is_err());
+        for narrowing in [Narrowing::MostElements, Narrowing::FinestFit] {
+            assert!(to_budget(p.clone(), t.clone(), 1000, 4.0, &side_count, narrowing, &|| true).is_err());
+        }
     }
 
     proptest! {
