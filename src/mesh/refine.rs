@@ -637,7 +637,7 @@ pub(crate) mod tests {
         {
             let exact = narrowing == Narrowing::FinestFit || input != 1;
             for sides in [1usize, 2] {
-                for budget in [40, 90, 333, 700, 1000, 2500, 5000] {
+                for budget in [33, 40, 90, 137, 333, 700, 1000, 2500, 5000] {
                     let count_at = |h: f64| {
                         let mut q = p.clone();
                         let fine = two_level(&mut q, t, h, 4.0, budget);
