@@ -449,6 +449,34 @@ mod tests {
         assert!(fragments >= 12, "{fragments} fragments");
     }
 
+    /// Two points on one pixel, 1 and 3 m away: both land on the pixel `sx·x/w + cx`,
+    /// `sy·y/w + cy`, and the nearer has the larger depth key, `1/w` in perspective and `−d`
+    /// orthographic (`w = 1`), so the z-buffer keeps it in either projection.
+    #[test]
+    fn the_nearer_point_has_the_larger_depth_key_in_both_projections() {
+        for perspective in [true, false] {
+            let vp = Viewport { sx: 4.0, cx: 4.0, sy: -2.0, cy: 3.0, width: 8, height: 8, perspective };
+            let at = |d: f32| {
+                let w = if perspective { d } else { 1.0 };
+                vp.project(&ClipVertex { p: [0.5 * w, 0.25 * w, w, d], bary: [1.0, 0.0, 0.0] })
+            };
+            let (near, far) = (at(1.0), at(3.0));
+            for v in [near, far] {
+                assert!((v.x - 6.0).abs() < 1e-6 && (v.y - 2.5).abs() < 1e-6, "({}, {})", v.x, v.y);
+                assert_eq!(v.bary, [1.0, 0.0, 0.0]);
+            }
+            let keys = if perspective { (1.0, 1.0 / 3.0) } else { (-1.0, -3.0) };
+            assert!(
+                (near.z - keys.0).abs() < 1e-6 && (far.z - keys.1).abs() < 1e-6,
+                "{perspective}: {} {}",
+                near.z,
+                far.z
+            );
+            let far_inv_w = if perspective { 1.0 / 3.0 } else { 1.0 };
+            assert!((near.inv_w - 1.0).abs() < 1e-6 && (far.inv_w - far_inv_w).abs() < 1e-6);
+        }
+    }
+
     /// Outside means every vertex strictly outside one plane; a vertex on a plane is held by it.
     #[test]
     fn classify_names_the_planes_a_triangle_crosses() {
