@@ -1231,6 +1231,35 @@ mod tests {
         assert!(landed > 0);
     }
 
+    /// The ledger books what the receivers hold: after some shots between the plates (nothing
+    /// lands on a back, so no occluder term), what was reflected is Σ_j (B_j − E_j) A_j, what
+    /// was absorbed is Σ_j (B_j − E_j) A_j (1 − ρ_j) / ρ_j, and what was shot is both plus what
+    /// escaped; the unshot power is what was emitted less all three.
+    #[test]
+    fn the_ledger_books_what_the_receivers_hold() {
+        let model = plates(1.0);
+        let mut solver = Solver::new(&model, SolverSettings { hemicube: 16, max_shots: Some(5), ..Default::default() });
+        solver.run(&CancelToken::new(), &mut Quiet);
+        assert_eq!(solver.shots, 5);
+        let (mut reflected, mut absorbed) = (Rgb::ZERO, Rgb::ZERO);
+        for (j, e) in model.mesh.elements.iter().enumerate() {
+            let gained = (solver.radiosity[j].0 - e.emission.0) * e.area;
+            reflected += gained;
+            absorbed += gained.zip(e.reflectance, |g, r| g * (1.0 - r) / r);
+        }
+        let e = solver.energy();
+        let scale = e.emitted.0.max_channel();
+        for (what, booked, held) in [
+            ("reflected", e.reflected.0, reflected),
+            ("absorbed", e.absorbed.0, absorbed),
+            ("shot", e.shot.0, e.reflected.0 + e.absorbed.0 + e.escaped.0),
+            ("unshot", e.unshot.0, e.emitted.0 - e.absorbed.0 - e.escaped.0),
+        ] {
+            assert!(off(booked, held) <= 1e-9 * scale, "{what}: booked {booked:?}, held {held:?}");
+        }
+        assert!(absorbed.min_channel() > 0.0 && e.escaped.0.min_channel() > 0.0);
+    }
+
     /// A grey floor alone under a uniform sky of radiance L: one shot of the sky gives every element
     /// irradiance π L, so B = ρ π L; the ledger books the power that landed, shot and emitted.
     #[test]
