@@ -1282,6 +1282,27 @@ mod tests {
         assert!(off(e.reflected.0, Rgb::splat(0.5 * PI * area)) < 1e-9, "{e:?}");
     }
 
+    /// A sun alone over a grey floor: nothing emits until the sun has shot, so the solve must not
+    /// stop as converged before it; its one shot gives every element B = ρ E⊥ (straight down).
+    #[test]
+    fn a_sun_alone_shoots_before_the_solve_converges() {
+        let mut s = Scene::new();
+        let grey = s.add_material(Material { reflectance: Rgb::splat(0.5), ..Material::gltf_default() });
+        quad(&mut s, grey, Vec3::ZERO, Vec3::X, Vec3::Y);
+        let mut model = Model::of(&s, &MeshSettings::new(32));
+        model.lights.suns.push(crate::scene::Sun {
+            node: crate::scene::Named { index: 0, name: None },
+            direction: glam::DVec3::NEG_Z,
+            irradiance: crate::color::Irradiance(Rgb::splat(2.0)),
+        });
+        let mut solver = Solver::new(&model, SolverSettings::default());
+        assert_eq!(solver.run(&CancelToken::new(), &mut Quiet), StopReason::Converged);
+        assert!(solver.shots >= 1);
+        for b in solver.radiosity() {
+            assert!(off(b.0, Rgb::ONE) < 1e-9, "{b:?}");
+        }
+    }
+
     /// Plain shooting (ω = 1) leaves a shooter's channels at exactly zero; in a grey plate that
     /// is lit white by a black light and then only red by a red wall, green and blue stay at zero
     /// after its first shot. A zero channel is not a take-back of over-shot power: the solve goes
