@@ -1258,6 +1258,10 @@ mod tests {
             assert!(off(booked, held) <= 1e-9 * scale, "{what}: booked {booked:?}, held {held:?}");
         }
         assert!(absorbed.min_channel() > 0.0 && e.escaped.0.min_channel() > 0.0);
+        // The largest share of a shot that landed: at least the plates' mean factor (0.1998) and
+        // at most the factor from the light's centre to the whole receiver (0.2394).
+        let m = solver.max_row_sum();
+        assert!((0.1998..=0.2394).contains(&m), "{m}");
     }
 
     /// A grey floor alone under a uniform sky of radiance L: one shot of the sky gives every element
