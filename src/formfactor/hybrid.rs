@@ -268,6 +268,9 @@ mod tests {
         hybrid.fill(&model, &shot, &mut first, never).expect("never");
         let rows = hybrid.cache[p.index()].as_ref().map(NearRows::size);
         assert_eq!(rows, Some(hybrid.cached), "cached at the first shot");
+        // Its receivers: the plate's and the ceiling's elements, never the patch's own.
+        let receivers: Vec<u32> = hybrid.cache[p.index()].iter().flat_map(|r| r.entries.iter().map(|e| e.0)).collect();
+        assert!(!receivers.is_empty() && receivers.iter().all(|&j| mesh.elements[j as usize].patch != p));
         let mut again = Vec::new();
         hybrid.fill(&model, &shot, &mut again, never).expect("never");
         assert_eq!(first, again);
