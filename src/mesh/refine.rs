@@ -554,6 +554,12 @@ pub(crate) mod tests {
         };
         let first = capped();
         assert!(first.iter().any(|t| t.tag as usize >= tags), "nothing was split");
+        // A cap no patch exceeds leaves every patch as it is.
+        let mut count: HashMap<u32, usize> = HashMap::new();
+        patches.iter().for_each(|t| *count.entry(t.tag).or_default() += 1);
+        let mut uncapped = patches.clone();
+        cap_tags(&mut uncapped, count.values().copied().max().unwrap_or(0));
+        assert!(uncapped == patches);
         for _ in 0..3 {
             assert!(capped() == first);
         }
@@ -598,6 +604,27 @@ pub(crate) mod tests {
                         assert_eq!(n, Vec3::Z, "at {q}");
                     }
                 }
+            }
+        }
+    }
+
+    /// The longest edge, whatever the vertex order: the 3-4-5 triangle's hypotenuse, and between
+    /// two equal longest edges the one of the smaller key (vertices 0 and 2 of an isosceles
+    /// triangle whose apex is vertex 2), so both triangles of a shared edge choose alike.
+    #[test]
+    fn the_longest_edge_is_found_in_every_vertex_order() {
+        let orders = [[0, 1, 2], [1, 2, 0], [2, 0, 1], [0, 2, 1], [2, 1, 0], [1, 0, 2]];
+        let cases = [
+            ([DVec3::ZERO, DVec3::new(3.0, 0.0, 0.0), DVec3::new(0.0, 4.0, 0.0)], [1, 2], 25.0),
+            ([DVec3::ZERO, DVec3::new(2.0, 0.0, 0.0), DVec3::new(1.0, 3.0, 0.0)], [0, 2], 10.0),
+        ];
+        for (p, ends, l2) in cases {
+            for v in orders {
+                let t = Tri::new(v, [Vec3::ZERO; 3], 0, [[Vec2::ZERO; 3]; 2]);
+                let (i, found) = longest_edge(&t, &p);
+                let mut edge = [v[i], v[(i + 1) % 3]];
+                edge.sort();
+                assert_eq!((edge, found), (ends, l2), "vertex order {v:?}");
             }
         }
     }
