@@ -140,6 +140,26 @@ mod tests {
         assert!(each < 0.09, "{each}");
     }
 
+    /// Far receivers that face away from the shooter, or lie behind it, get nothing: a 4 m plate
+    /// 3 m above a floor patch facing up (away), and one 3 m below facing up (towards the floor's
+    /// back). The row is empty and every bit of the shot escapes.
+    #[test]
+    fn far_receivers_facing_away_or_behind_get_nothing() {
+        let mut s = Scene::new();
+        let m = grey(&mut s);
+        grid(&mut s, m, Vec3::new(-0.5, -0.5, 0.0), (Vec3::X, 8), (Vec3::Y, 8));
+        for z in [3.0, -3.0] {
+            grid(&mut s, m, Vec3::new(-2.0, -2.0, z), (Vec3::X * 4.0, 1), (Vec3::Y * 4.0, 1));
+        }
+        let model = Model::of(&s, &MeshSettings { elements_per_patch: 4, ..MeshSettings::new(64) });
+        let p = model.mesh.elements[0].patch;
+        let ones = vec![1.0; model.mesh.patches[p.index()].count as usize];
+        let shot = from_centre(&model, p, &ones);
+        let mut row = Vec::new();
+        let cov = RaycastRows::new(&model).fill(&model, &shot, &mut row, &crate::cancel::never).expect("never");
+        assert!(row.is_empty() && cov.elements == 0.0 && cov.escaped == 1.0, "{row:?}, {cov:?}");
+    }
+
     /// Two copies of a 4 m ceiling 1 m above a floor patch (a duplicated triangle soup) would each
     /// take most of its shot: the row still hands out no more than the shot, split evenly.
     #[test]
