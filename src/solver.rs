@@ -148,6 +148,13 @@ const JITTER_SHRINK: f64 = 0.8;
 /// Elements whose normals are within about 1° of their patch's count as coplanar with it.
 const COPLANAR_COS: f64 = 0.99985;
 
+/// Whether every element of patch `p` is coplanar with it ([`COPLANAR_COS`]): then the patch's
+/// normal is the one to shoot along, wherever the eye sits on it.
+fn is_flat(mesh: &crate::mesh::Mesh, p: PatchId) -> bool {
+    let normal = mesh.patches[p.index()].normal;
+    mesh.patch_members(p).iter().all(|&e| mesh.elements[e as usize].normal.dot(normal) > COPLANAR_COS)
+}
+
 /// SplitMix64 (Steele, Lea & Flood 2014): a well-mixed 64-bit hash for seeding per-shot randomness.
 fn splitmix64(mut x: u64) -> u64 {
     x = x.wrapping_add(0x9E37_79B9_7F4A_7C15);
@@ -863,7 +870,7 @@ impl<'m> Solver<'m> {
             weight += w;
         }
         let point = if weight > 0.0 { sum / weight } else { patch.centroid };
-        let coplanar = members.iter().all(|&e| mesh.elements[e as usize].normal.dot(patch.normal) > COPLANAR_COS);
+        let coplanar = is_flat(mesh, p);
         if coplanar {
             return (point, patch.normal);
         }
@@ -902,7 +909,7 @@ impl<'m> Solver<'m> {
         let [p0, p1, p2] = f.v.map(|v| mesh.positions[v as usize]);
         let (a, b) = if r[0] + r[1] > 1.0 { (1.0 - r[0], 1.0 - r[1]) } else { (r[0], r[1]) };
         let q = p0 + (p1 - p0) * a + (p2 - p0) * b;
-        let coplanar = members.iter().all(|&e| mesh.elements[e as usize].normal.dot(patch.normal) > COPLANAR_COS);
+        let coplanar = is_flat(mesh, p);
         (el.centroid + (q - el.centroid) * JITTER_SHRINK, if coplanar { patch.normal } else { el.normal })
     }
 }
