@@ -1016,6 +1016,59 @@ mod tests {
         assert!(eye.distance(want) < 1e-12 && normal == mesh.patches[p.index()].normal, "{eye} against {want}");
     }
 
+    /// A patch that is not flat shoots from its member nearest the power centroid, along that
+    /// member's normal, not from the centroid (which floats off the surface): a shallow valley of
+    /// two slopes 0.2 m per m (11°), folded at x = 0.375 m, of more input triangles than the
+    /// budget, so clustered into patches (cells 0.5 m wide) of which some span the fold; the
+    /// others are flat and shoot along their own normal.
+    #[test]
+    fn a_patch_that_is_not_flat_shoots_from_its_member_nearest_the_centroid() {
+        let mut s = Scene::new();
+        let m = crate::formfactor::tests::grey(&mut s);
+        let n = 8u32;
+        let at = |i: u32, j: u32| {
+            let x = i as f32 / n as f32;
+            Vec3::new(x, j as f32 / n as f32, 0.2 * (x - 0.375).abs())
+        };
+        let positions = (0..=n).flat_map(|i| (0..=n).map(move |j| at(i, j))).collect();
+        let triangles = (0..n)
+            .flat_map(|i| (0..n).map(move |j| i * (n + 1) + j))
+            .flat_map(|a| [[a, a + n + 1, a + n + 2], [a, a + n + 2, a + 1]])
+            .collect();
+        s.add_surface("valley", m, positions, triangles).unwrap();
+        let model = Model::of(&s, &MeshSettings { elements_per_patch: 16, ..MeshSettings::new(64) });
+        let mesh = &model.mesh;
+        let mut solver = Solver::new(&model, SolverSettings::default());
+        solver.radiosity.iter_mut().for_each(|b| *b = Radiosity(Rgb::ONE));
+        // Whether the members' normals stray from the patch's by more than `cos`.
+        let strays = |p: PatchId, cos: f64| {
+            let normal = mesh.patches[p.index()].normal;
+            mesh.patch_members(p).iter().any(|&e| mesh.elements[e as usize].normal.dot(normal) < cos)
+        };
+        let bent: Vec<PatchId> = (0..mesh.patches.len() as u32).map(PatchId).filter(|&p| strays(p, 0.999)).collect();
+        assert!(!bent.is_empty(), "no patch spans the fold");
+        for p in bent {
+            let members = mesh.patch_members(p);
+            let area: f64 = members.iter().map(|&e| mesh.elements[e as usize].area).sum();
+            let centroid = members
+                .iter()
+                .map(|&e| mesh.elements[e as usize].centroid * mesh.elements[e as usize].area)
+                .sum::<DVec3>()
+                / area;
+            let nearest = members
+                .iter()
+                .map(|&e| &mesh.elements[e as usize])
+                .min_by(|a, b| a.centroid.distance_squared(centroid).total_cmp(&b.centroid.distance_squared(centroid)))
+                .expect("members");
+            assert_eq!(solver.power_centroid(p), (nearest.centroid, nearest.normal));
+        }
+        let flat = (0..mesh.patches.len() as u32).map(PatchId).find(|&p| !strays(p, 1.0 - 1e-9));
+        assert!(flat.is_some(), "no patch on one slope");
+        for p in flat {
+            assert_eq!(solver.power_centroid(p).1, mesh.patches[p.index()].normal);
+        }
+    }
+
     /// The factor in use is the one asked for, or without one the scene's: more than 1 for the
     /// plates, both of glTF's default white (ρ = [`crate::scene::MAX_REFLECTANCE`]).
     #[test]
