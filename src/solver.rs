@@ -1346,6 +1346,30 @@ mod tests {
         assert!(off(e.reflected.0, Rgb::splat(0.5 * PI * area)) < 1e-9, "{e:?}");
     }
 
+    /// What hits the back of a one-sided face is absorbed: a light shooting at a grey plate 1 m
+    /// above it that faces away (up, like the light) lands nothing, reflects nothing, and books
+    /// the share of its shot that the plate's back took (about the plates' factor, 0.2) as
+    /// absorbed and the rest as escaped.
+    #[test]
+    fn what_hits_a_back_is_absorbed() {
+        let mut s = Scene::new();
+        let light = s.add_material(Material { emission: Radiance(Rgb::ONE), ..Material::gltf_default() });
+        let grey = s.add_material(Material::gltf_default());
+        quad(&mut s, light, Vec3::ZERO, Vec3::X, Vec3::Y);
+        quad(&mut s, grey, Vec3::Z, Vec3::X, Vec3::Y);
+        let model = Model::of(&s, &MeshSettings::new(64));
+        let mut solver = Solver::new(&model, SolverSettings { hemicube: 16, max_shots: Some(1), ..Default::default() });
+        solver.run(&CancelToken::new(), &mut Quiet);
+        let last = solver.last_shot().expect("one shot");
+        let (e, cov) = (solver.energy(), last.coverage);
+        assert!(last.row.is_empty() && cov.elements == 0.0 && (0.15..0.25).contains(&cov.occluders), "{cov:?}");
+        let scale = e.shot.0.max_channel();
+        assert_eq!(e.reflected.0, Rgb::ZERO);
+        assert!(off(e.absorbed.0, last.power.0 * cov.occluders) <= 1e-9 * scale, "{e:?}");
+        assert!(off(e.escaped.0, last.power.0 * cov.escaped) <= 1e-9 * scale, "{e:?}");
+        assert!(off(e.shot.0, e.absorbed.0 + e.escaped.0) <= 1e-9 * scale, "{e:?}");
+    }
+
     /// A sun alone over a grey floor: nothing emits until the sun has shot, so the solve must not
     /// stop as converged before it; its one shot gives every element B = ρ E⊥ (straight down).
     #[test]
