@@ -1063,10 +1063,8 @@ mod tests {
             assert_eq!(solver.power_centroid(p), (nearest.centroid, nearest.normal));
         }
         let flat = (0..mesh.patches.len() as u32).map(PatchId).find(|&p| !strays(p, 1.0 - 1e-9));
-        assert!(flat.is_some(), "no patch on one slope");
-        for p in flat {
-            assert_eq!(solver.power_centroid(p).1, mesh.patches[p.index()].normal);
-        }
+        let flat = flat.expect("a patch on one slope");
+        assert_eq!(solver.power_centroid(flat).1, mesh.patches[flat.index()].normal);
     }
 
     /// The factor in use is the one asked for, or without one the scene's: more than 1 for the
