@@ -700,6 +700,29 @@ pub(crate) mod tests {
         }
     }
 
+    /// The search stops as soon as it can: at a trial that meets the budget exactly (on the unit
+    /// quad the area's first guess does, for a budget of 2·4^k elements), else once its bracket
+    /// is within [`NARROW_ENOUGH`]. The quad's first guess fits and the next trial, a [`STEP`]
+    /// finer, does not, so the narrowing halves log [`STEP`] until it is below
+    /// log(1 + [`NARROW_ENOUGH`]): `⌈log₂(ln STEP / ln(1 + NARROW_ENOUGH))⌉` trials, fewer than
+    /// [`NARROW_STEPS`]. (With [`Narrowing::MostElements`] a stalled bracket can take them all.)
+    #[test]
+    fn the_budget_search_stops_as_soon_as_it_can() {
+        let bisections = (STEP.ln() / NARROW_ENOUGH.ln_1p()).log2().ceil() as usize;
+        assert!(bisections < NARROW_STEPS);
+        let (p, t) = quad();
+        for sides in [1usize, 2] {
+            let side_count = |_: &Tri| sides;
+            for (budget, trials) in [(64, 2), (128, 2), (90, 2 + bisections), (1000, 2 + bisections)] {
+                let finest = Narrowing::FinestFit;
+                let refined = to_budget(p.clone(), t.clone(), budget, 4.0, &side_count, finest, &crate::cancel::never);
+                let (_, tris, _, stats) = refined.expect("never");
+                let exact = tris.len() * sides == budget;
+                assert_eq!((stats.evaluations, exact), (trials, trials == 2), "{sides} sides, budget {budget}");
+            }
+        }
+    }
+
     /// [`Narrowing::MostElements`] keeps the meshes of meshing versions 1 to 5, shortfall and
     /// all (a kept job is rebuilt to the mesh it was solved on): the count its doc gives, and
     /// what [`Narrowing::FinestFit`] finds instead.
