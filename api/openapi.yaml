@@ -750,8 +750,8 @@ components:
         meshing:
           type: integer
           minimum: 1
-          maximum: 5
-          description: 'Meshing rules, by version: 1 cuts the input where surfaces meet; 2 also along the hard shadows of suns and point lights; 3 also along the outlines of covers (a light panel just below the ceiling); 4 also along the penumbrae of strong area lights; 5 as 4, with cuts that survive degenerate input and adaptive meshes left without penumbra lines (4 and 5 are not yet the default); default: 3. The settings in force name the version, so a kept job is rebuilt to the mesh it was solved on.'
+          maximum: 6
+          description: 'Meshing rules, by version: 1 cuts the input where surfaces meet; 2 also along the hard shadows of suns and point lights; 3 also along the outlines of covers (a light panel just below the ceiling); 4 also along the penumbrae of strong area lights; 5 as 4, with cuts that survive degenerate input and adaptive meshes left without penumbra lines; 6 as 5, with a search for the element budget''s edge length that no longer stops short of it (4 to 6 are not yet the default); default: 3. The settings in force name the version, so a kept job is rebuilt to the mesh it was solved on.'
       additionalProperties: false
     Settings:
       type: object
@@ -877,8 +877,8 @@ components:
         meshing:
           type: [integer, 'null']
           minimum: 1
-          maximum: 5
-          description: 'Meshing rules, by version: 1 cuts the input where surfaces meet; 2 also along the hard shadows of suns and point lights; 3 also along the outlines of covers (a light panel just below the ceiling); 4 also along the penumbrae of strong area lights; 5 as 4, with cuts that survive degenerate input and adaptive meshes left without penumbra lines (4 and 5 are not yet the default). The settings in force name the version, so a kept job is rebuilt to the mesh it was solved on.'
+          maximum: 6
+          description: 'Meshing rules, by version: 1 cuts the input where surfaces meet; 2 also along the hard shadows of suns and point lights; 3 also along the outlines of covers (a light panel just below the ceiling); 4 also along the penumbrae of strong area lights; 5 as 4, with cuts that survive degenerate input and adaptive meshes left without penumbra lines; 6 as 5, with a search for the element budget''s edge length that no longer stops short of it (4 to 6 are not yet the default). The settings in force name the version, so a kept job is rebuilt to the mesh it was solved on.'
       additionalProperties: false
     SettingsSchema:
       type: object
