@@ -870,8 +870,7 @@ impl<'m> Solver<'m> {
             weight += w;
         }
         let point = if weight > 0.0 { sum / weight } else { patch.centroid };
-        let coplanar = is_flat(mesh, p);
-        if coplanar {
+        if is_flat(mesh, p) {
             return (point, patch.normal);
         }
         let nearest = members
@@ -909,8 +908,7 @@ impl<'m> Solver<'m> {
         let [p0, p1, p2] = f.v.map(|v| mesh.positions[v as usize]);
         let (a, b) = if r[0] + r[1] > 1.0 { (1.0 - r[0], 1.0 - r[1]) } else { (r[0], r[1]) };
         let q = p0 + (p1 - p0) * a + (p2 - p0) * b;
-        let coplanar = is_flat(mesh, p);
-        (el.centroid + (q - el.centroid) * JITTER_SHRINK, if coplanar { patch.normal } else { el.normal })
+        (el.centroid + (q - el.centroid) * JITTER_SHRINK, if is_flat(mesh, p) { patch.normal } else { el.normal })
     }
 }
 
