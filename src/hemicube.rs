@@ -811,8 +811,8 @@ mod tests {
         assert!(seen.iter().all(|&s| s > 1e-3), "each share is met: {seen:?}");
     }
 
-    /// Past [`MAX_DOUBLE`] a shot asked for at twice the resolution is drawn at the hemicube's own:
-    /// no finer buffers are made, and the row is the full resolution's.
+    /// Below [`MAX_DOUBLE`] a shot asked for at twice the resolution is drawn at 2R; past it, at
+    /// the hemicube's own: no finer buffers are made, and the row is the full resolution's.
     #[test]
     fn double_resolution_stops_at_its_cap() {
         let mesh = cornell_mesh(500);
@@ -822,7 +822,7 @@ mod tests {
             let mut h = Hemicube::new(r, n);
             let (_, full) = shoot(&mut h, &mesh, &draw, n / 2, Resolution::Full);
             let (_, double) = shoot(&mut h, &mesh, &draw, n / 2, Resolution::Double);
-            assert_eq!(h.fine.is_some(), fine, "R = {r}");
+            assert_eq!(h.fine.as_ref().map(|f| f.0.resolution), fine.then_some(2 * r), "R = {r}");
             assert_eq!(double == full, !fine, "R = {r}");
         }
     }
