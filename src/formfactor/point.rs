@@ -187,20 +187,25 @@ mod tests {
     }
 
     /// A hard-edged cone of half-angle θ covers `2π (1 − cos θ)`, whichever way it points: the
-    /// integral is taken in the cone's own frame.
+    /// integral is taken in the cone's own frame. A soft edge from `θ_i` to `θ_o` (the
+    /// extension's falloff, quadratic in the cosine) adds a third of its band: `2π (1 − cos θ_i)
+    /// + 2π (cos θ_i − cos θ_o) / 3`.
     #[test]
-    fn a_spot_s_solid_angle_does_not_depend_on_its_axis() {
-        let half = 0.5f32;
-        let exact = 2.0 * PI * (1.0 - f64::from(half).cos());
-        for axis in [Vec3::Z, Vec3::X, Vec3::new(0.6, -0.8, 0.0)] {
-            let light = PointLight {
-                node: Named { index: 0, name: None },
-                position: Vec3::ZERO,
-                intensity: Rgb::splat(1.0),
-                spot: Some(Spot { axis, inner: half, outer: half }),
-            };
-            let omega = light_solid_angle(&light);
-            assert!((omega - exact).abs() < 1e-3 * exact, "axis {axis}: {omega} against {exact}");
+    fn a_spot_s_solid_angle_is_its_closed_form_whichever_way_it_points() {
+        let spot = |axis: Vec3, inner: f32, outer: f32| PointLight {
+            node: Named { index: 0, name: None },
+            position: Vec3::ZERO,
+            intensity: Rgb::splat(1.0),
+            spot: Some(Spot { axis, inner, outer }),
+        };
+        for (inner, outer, bound) in [(0.5f32, 0.5f32, 1e-12), (1.0, 1.0, 1e-12), (3.0, 3.0, 1e-12), (0.3, 0.8, 5e-7)] {
+            let (ci, co) = (f64::from(inner).cos(), f64::from(outer).cos());
+            let exact = 2.0 * PI * ((1.0 - ci) + (ci - co) / 3.0);
+            for axis in [Vec3::Z, Vec3::X, Vec3::new(0.6, -0.8, 0.0)] {
+                let omega = light_solid_angle(&spot(axis, inner, outer));
+                let error = (omega - exact).abs() / exact;
+                assert!(error < bound, "{inner}..{outer} about {axis}: {omega} against {exact} ({error:e})");
+            }
         }
     }
 }
