@@ -609,7 +609,7 @@ impl<'m> Solver<'m> {
                     Err(stop) => return stop,
                 },
             };
-            let interrupted = || cancel.is_cancelled() || past_deadline();
+            let interrupted = || interruption(cancel, &past_deadline).is_some();
             let result = match shooter {
                 Shooter::Light(k) => self.shoot_light(k, &interrupted),
                 Shooter::Sun(k) => self.shoot_sun(k, &interrupted),
@@ -619,7 +619,8 @@ impl<'m> Solver<'m> {
             };
             self.elapsed = start.elapsed();
             if result.is_err() {
-                return if cancel.is_cancelled() { StopReason::Cancelled } else { StopReason::TimeLimit };
+                // The shot stopped because one of the two said so, and neither takes it back.
+                return interruption(cancel, &past_deadline).unwrap_or(StopReason::TimeLimit);
             }
             observer.on_shot(self);
         }
@@ -938,6 +939,15 @@ enum Shooter {
     Settle(PatchId),
     Sun(usize),
     Sky,
+}
+
+/// Why a shot in progress must stop now, if it must: a cancellation, else a passed deadline.
+fn interruption(cancel: &CancelToken, past_deadline: &dyn Fn() -> bool) -> Option<StopReason> {
+    if cancel.is_cancelled() {
+        Some(StopReason::Cancelled)
+    } else {
+        past_deadline().then_some(StopReason::TimeLimit)
+    }
 }
 
 #[cfg(test)]
@@ -1420,6 +1430,104 @@ mod tests {
             .filter(|p| solver.patch_shots[p.index()] > 1 && solver.unshot[p.index()].0.to_array()[1..] == [0.0, 0.0])
             .count();
         assert!(zero > 0, "some grey patch shoots again with green and blue at zero");
+    }
+
+    /// A shot in progress stops when the solve is cancelled or its deadline has passed, either
+    /// one; a cancellation is named as such even past the deadline.
+    #[test]
+    fn a_shot_is_interrupted_by_a_cancellation_or_a_passed_deadline() {
+        let (live, cancelled) = (CancelToken::new(), CancelToken::new());
+        cancelled.cancel();
+        for (cancel, past, want) in [
+            (&live, false, None),
+            (&live, true, Some(StopReason::TimeLimit)),
+            (&cancelled, false, Some(StopReason::Cancelled)),
+            (&cancelled, true, Some(StopReason::Cancelled)),
+        ] {
+            let at = format!("cancelled {}, past the deadline {past}", cancel.is_cancelled());
+            assert_eq!(interruption(cancel, &|| past), want, "{at}");
+        }
+    }
+
+    /// The solve does not depend on the unit of power: the plates emitting 2⁻¹⁰, 1 and 2¹⁰ take
+    /// the same shots, settling included (its stop is a share of the emitted power, as the
+    /// threshold is), and end with radiosities in that ratio. A power of two scales every product
+    /// without rounding, so the ratio is exact.
+    #[test]
+    fn the_solve_scales_with_the_emitted_power() {
+        let settings = SolverSettings { hemicube: 16, ..SolverSettings::default() };
+        let solve = |scale: f64| {
+            let model = plates(scale);
+            let mut solver = Solver::new(&model, settings.clone());
+            assert_eq!(solver.run(&CancelToken::new(), &mut Quiet), StopReason::Converged, "scale {scale}");
+            let over_shot: f64 = solver.unshot.iter().map(|u| (-u.sum()).max(0.0)).sum();
+            assert!(over_shot <= SETTLED * settings.threshold * solver.emitted_scalar, "scale {scale}: {over_shot}");
+            (solver.shots, solver.radiosity.clone())
+        };
+        let (shots, radiosity) = solve(1.0);
+        for scale in [1.0 / 1024.0, 1024.0] {
+            let (scaled_shots, scaled) = solve(scale);
+            assert_eq!(scaled_shots, shots, "scale {scale}");
+            for (j, (b, s)) in radiosity.iter().zip(&scaled).enumerate() {
+                assert_eq!(b.0 * scale, s.0, "scale {scale}, element {j}");
+            }
+        }
+    }
+
+    /// The emitters' unshot power lands where their shots did. Two plates, a near-black emitter and a
+    /// dark grey receiver (ρ = 0.2, so its patches stay weaker than the emitter's): once the
+    /// emitter has shot enough of its patches for the shapes to count (β ≥ ½; ω = 1: nothing
+    /// over-shot), and before anything reflected shoots, the display adds to each element
+    /// `ρ (H + β f Φ_e d_j / (A_j Σ d))`: `H` the even part (all an element gets that nothing has
+    /// landed on), `Φ_e` the unshot power of the patches that emit, `f` the landed fraction, `β`
+    /// the ambient shape and `d_j` what the shots landed on `j`.
+    #[test]
+    fn the_emitters_unshot_power_lands_where_their_shots_did() {
+        let mut s = Scene::new();
+        let light = s.add_material(Material {
+            reflectance: Rgb::splat(0.01),
+            emission: Radiance(Rgb::ONE),
+            ..Material::gltf_default()
+        });
+        let grey = s.add_material(Material { reflectance: Rgb::splat(0.2), ..Material::gltf_default() });
+        quad(&mut s, light, Vec3::ZERO, Vec3::X, Vec3::Y);
+        quad(&mut s, grey, Vec3::Z, Vec3::Y, Vec3::X);
+        let model = Model::of(&s, &MeshSettings::new(64));
+        let mesh = &model.mesh;
+        let settings = SolverSettings { hemicube: 16, overshoot: Some(1.0), max_shots: Some(0), ..Default::default() };
+        let mut solver = Solver::new(&model, settings);
+        while ambient_shape(solver.unshot_fraction()) < 0.5 {
+            solver.settings.max_shots = Some(solver.shots + 1);
+            assert_eq!(solver.run(&CancelToken::new(), &mut Quiet), StopReason::MaxShots);
+        }
+        assert!(solver.landed.iter().all(|l| l[1] == [0.0; 3]), "{} shots: one was reflected light", solver.shots);
+        let added: Vec<Rgb> = solver
+            .display_radiosity()
+            .iter()
+            .zip(&solver.radiosity)
+            .zip(&mesh.elements)
+            .map(|((d, b), e)| (d.0 - b.0).zip(e.reflectance, |x, r| x / r))
+            .collect();
+        let dark = solver.landed.iter().position(|l| l == &[[0.0; 3]; 2]).expect("an element nothing landed on");
+        let even = added[dark];
+        let mut emitting: Vec<PatchId> =
+            mesh.elements.iter().filter(|e| e.emission.0.sum() > 0.0).map(|e| e.patch).collect();
+        emitting.sort_unstable_by_key(|p| p.0);
+        emitting.dedup();
+        let emitters = emitting.iter().fold(Rgb::ZERO, |a, p| a + solver.unshot[p.index()].0);
+        let direct = emitters * (ambient_shape(solver.unshot_fraction()) * solver.landed_fraction());
+        let to_land = solver.ambient().0 * mesh.element_area();
+        assert!(direct.min_channel() > 0.0 && off(direct, to_land) > 0.0, "{direct:?} of {to_land:?}");
+        let landed: Vec<Rgb> = solver.landed.iter().map(|l| Rgb::from_f32(l[0])).collect();
+        let total = landed.iter().fold(Rgb::ZERO, |a, &d| a + d);
+        let mut lit = 0;
+        for (j, e) in mesh.elements.iter().enumerate() {
+            let want = (direct * landed[j]).zip(total, |x, t| x / t);
+            let got = (added[j] - even) * e.area;
+            assert!(off(got, want) <= 1e-9 * direct.max_channel(), "element {j}: {got:?} against {want:?}");
+            lit += usize::from(want.sum() > 0.0);
+        }
+        assert!(lit > 1, "{lit} elements lit");
     }
 
     /// A power that is not finite anywhere stops the solve as `NotFinite`: it is neither skipped by
