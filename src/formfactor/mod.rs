@@ -283,6 +283,24 @@ pub(crate) mod tests {
         grid(s, material, Vec3::new(-half, -half, z), (Vec3::X * side, n), (Vec3::Y * side, n));
     }
 
+    /// The 4 m floor of [`occluded_floor`] with a closed 1 m box standing on it, centred at the
+    /// origin (2 × 2 quads a face, each facing out): the floor under the box is buried.
+    pub(crate) fn boxed_floor() -> crate::model::Model {
+        let mut s = Scene::new();
+        let m = grey(&mut s);
+        square(&mut s, m, FLOOR_HALF, 16, 0.0);
+        let (x, y, z) = (Vec3::X, Vec3::Y, Vec3::Z);
+        let c = Vec3::new(-0.5, -0.5, 0.0);
+        // Each face's (u, v) ordered so that u × v points out.
+        for (o, u, v) in [(c, y, x), (c + z, x, y), (c, z, y), (c + x, y, z), (c, x, z), (c + y, z, x)] {
+            grid(&mut s, m, o, (u, 2), (v, 2));
+        }
+        let model = crate::model::Model::of(&s, &MeshSettings::new(256));
+        let buried = (0..model.mesh.elements.len()).filter(|&j| model.accel.is_buried(ElementId(j as u32))).count();
+        assert!(buried >= 2 * 4 * 4, "{buried} buried: the floor under the box");
+        model
+    }
+
     /// A 4 m floor of 0.25 m quads facing up at z = 0, under a 0.5 m square facing up at
     /// [`OCCLUDER_HEIGHT`], both grey and each meshed into its own triangles (there are more of
     /// them than the element budget, so none is split): a point light at twice the occluder's

@@ -162,19 +162,7 @@ mod tests {
     /// which it would see through the gap of a ray's lift, is buried.
     #[test]
     fn a_point_light_shut_in_a_box_lights_nothing() {
-        use crate::formfactor::tests::{grey, grid, square};
-        let mut s = crate::scene::Scene::new();
-        let m = grey(&mut s);
-        square(&mut s, m, FLOOR_HALF, 16, 0.0);
-        let (x, y, z) = (Vec3::X, Vec3::Y, Vec3::Z);
-        let c = Vec3::new(-0.5, -0.5, 0.0);
-        // Each face's (u, v) ordered so that u × v points out.
-        for (o, u, v) in [(c, y, x), (c + z, x, y), (c, z, y), (c + x, y, z), (c, x, z), (c + y, z, x)] {
-            grid(&mut s, m, o, (u, 2), (v, 2));
-        }
-        let mut model = crate::model::Model::of(&s, &crate::mesh::MeshSettings::new(256));
-        let buried = (0..model.mesh.elements.len()).filter(|&j| model.accel.is_buried(ElementId(j as u32))).count();
-        assert!(buried >= 2 * 4 * 4, "{buried} buried: the floor under the box");
+        let mut model = crate::formfactor::tests::boxed_floor();
         model.lights.points.push(PointLight {
             node: Named { index: 0, name: None },
             position: Vec3::new(0.1, 0.05, 0.5),

@@ -271,6 +271,21 @@ mod tests {
         assert!(line_rms < 0.6 * element_rms, "line-mean RMS {line_rms} against {element_rms} per element");
     }
 
+    /// The floor under a box standing on it is buried and gets no sky, though a ray lifted off it
+    /// starts inside the box (whose faces turn their backs to it); the floor outside sees sky.
+    #[test]
+    fn the_floor_under_a_box_gets_no_sky() {
+        let model = crate::formfactor::tests::boxed_floor();
+        let sky = Sky::Uniform(Radiance(crate::color::Rgb::ONE));
+        let factors = SkyRows::default().sky_factors(&model, &sky, &crate::cancel::never).expect("never");
+        let buried = |j: usize| model.accel.is_buried(ElementId(j as u32));
+        for (j, f) in factors.iter().enumerate().filter(|&(j, _)| buried(j)) {
+            assert_eq!(*f, 0.0, "buried element {j}");
+        }
+        let lit = (0..factors.len()).filter(|&j| !buried(j) && factors[j] > 0.0).count();
+        assert!(lit > 16 * 16, "{lit} elements see the sky");
+    }
+
     /// A plate facing all but straight down under the overcast sky: its open factor is positive
     /// (a sliver of sky a milliradian wide past its horizon), but none of its rays reaches that
     /// sliver, so every ray meets sky of weight zero. Its factor is zero, not 0/0, and the sky's
