@@ -271,19 +271,31 @@ mod tests {
         assert!(line_rms < 0.6 * element_rms, "line-mean RMS {line_rms} against {element_rms} per element");
     }
 
-    /// The floor under a box standing on it is buried and gets no sky, though a ray lifted off it
-    /// starts inside the box (whose faces turn their backs to it); the floor outside sees sky.
+    /// What is buried gets no sky: the floor under a box standing on it (a ray lifted off it
+    /// starts inside the box, whose faces turn their backs to it), and a floor under a panel
+    /// 1 mm above it, a cover (rays near the horizon would leave through the gap); the floor
+    /// outside sees sky.
     #[test]
-    fn the_floor_under_a_box_gets_no_sky() {
-        let model = crate::formfactor::tests::boxed_floor();
+    fn a_buried_floor_gets_no_sky() {
+        let covered = {
+            let mut s = Scene::new();
+            let m = grey(&mut s);
+            crate::formfactor::tests::square(&mut s, m, 0.5, 4, 0.0);
+            crate::formfactor::tests::square(&mut s, m, 0.2, 1, 1e-3);
+            crate::model::Model::of(&s, &MeshSettings::new(512))
+        };
         let sky = Sky::Uniform(Radiance(crate::color::Rgb::ONE));
-        let factors = SkyRows::default().sky_factors(&model, &sky, &crate::cancel::never).expect("never");
-        let buried = |j: usize| model.accel.is_buried(ElementId(j as u32));
-        for (j, f) in factors.iter().enumerate().filter(|&(j, _)| buried(j)) {
-            assert_eq!(*f, 0.0, "buried element {j}");
+        for (name, model) in [("box", crate::formfactor::tests::boxed_floor()), ("cover", covered)] {
+            let factors = SkyRows::default().sky_factors(&model, &sky, &crate::cancel::never).expect("never");
+            let buried = |j: usize| model.accel.is_buried(ElementId(j as u32));
+            let count = (0..factors.len()).filter(|&j| buried(j)).count();
+            assert!(count > 0, "{name}: nothing buried");
+            for (j, f) in factors.iter().enumerate().filter(|&(j, _)| buried(j)) {
+                assert_eq!(*f, 0.0, "{name}: buried element {j}");
+            }
+            let lit = (0..factors.len()).filter(|&j| !buried(j) && factors[j] > 0.0).count();
+            assert!(lit > count, "{name}: {lit} elements see the sky, {count} buried");
         }
-        let lit = (0..factors.len()).filter(|&j| !buried(j) && factors[j] > 0.0).count();
-        assert!(lit > 16 * 16, "{lit} elements see the sky");
     }
 
     /// A plate facing all but straight down under the overcast sky: its open factor is positive
