@@ -201,31 +201,48 @@ mod tests {
 
     /// Radiosity linear over the surface (element values are its centroid values, their means):
     /// the reconstruction is exact at every vertex, boundary and corners included, where plain
-    /// means sit half an element inside. A step (a hard shadow) rings nowhere inside the surface,
-    /// and a steep fall to an edge cannot extrapolate below zero.
+    /// means sit half an element inside, on a square 1 mm, 1 m or 1 km wide (the fit's
+    /// conditioning test is relative, so a small scene keeps its gradients). A step (a hard
+    /// shadow) rings nowhere inside the surface, and a steep fall to an edge cannot extrapolate
+    /// below zero.
     #[test]
     fn corner_values_reconstruct_linear_light_exactly() {
+        for side in [1e-3f32, 1.0, 1e3] {
+            let mut s = crate::scene::Scene::new();
+            let material = crate::formfactor::tests::grey(&mut s);
+            crate::formfactor::tests::grid(
+                &mut s,
+                material,
+                glam::Vec3::ZERO,
+                (glam::Vec3::X * side, 1),
+                (glam::Vec3::Y * side, 1),
+            );
+            let m = Mesh::build(&s, &MeshSettings::new(400));
+            let side = f64::from(side);
+            let f = |p: DVec3| Rgb::splat(1.0 + 3.0 * p.x / side + 0.5 * p.y / side);
+            let values: Vec<Rgb> = m.elements.iter().map(|e| f(e.centroid)).collect();
+            let b: Vec<Radiosity> = values.iter().map(|&x| Radiosity(x)).collect();
+            let linear = Shading::new(&m, &vec![false; m.elements.len()]).corner_values(&m, &b);
+            let mean = plain_means(&m, &values);
+            let (mut worst_mean, mut worst_linear) = (0.0f64, 0.0f64);
+            for (e, el) in m.elements.iter().enumerate() {
+                for k in 0..3 {
+                    let p = m.positions[m.faces[el.face as usize].v[k] as usize];
+                    let g = m.corner_group[3 * e + k] as usize;
+                    worst_mean = worst_mean.max((mean[g].r - f(p).r).abs());
+                    worst_linear = worst_linear.max((linear[g].0.r - f(p).r).abs());
+                }
+            }
+            assert!(worst_mean > 0.05, "side {side}: {worst_mean}");
+            assert!(worst_linear < 1e-9, "side {side}: {worst_linear}");
+        }
+
         let m = Mesh::build(&quad_scene(false), &MeshSettings::new(400));
         let shading = Shading::new(&m, &vec![false; m.elements.len()]);
         let corner_values = |v: &[Rgb]| -> Vec<Rgb> {
             let b: Vec<Radiosity> = v.iter().map(|&x| Radiosity(x)).collect();
             shading.corner_values(&m, &b).into_iter().map(|x| x.0).collect()
         };
-        let f = |p: DVec3| Rgb::splat(1.0 + 3.0 * p.x + 0.5 * p.y);
-        let values: Vec<Rgb> = m.elements.iter().map(|e| f(e.centroid)).collect();
-        let (mean, linear) = (plain_means(&m, &values), corner_values(&values));
-        let (mut worst_mean, mut worst_linear) = (0.0f64, 0.0f64);
-        for (e, el) in m.elements.iter().enumerate() {
-            for k in 0..3 {
-                let p = m.positions[m.faces[el.face as usize].v[k] as usize];
-                let g = m.corner_group[3 * e + k] as usize;
-                worst_mean = worst_mean.max((mean[g].r - f(p).r).abs());
-                worst_linear = worst_linear.max((linear[g].r - f(p).r).abs());
-            }
-        }
-        assert!(worst_mean > 0.05, "{worst_mean}");
-        assert!(worst_linear < 1e-9, "{worst_linear}");
-
         let step: Vec<Rgb> =
             m.elements.iter().map(|e| Rgb::splat(if e.centroid.x < 0.43 { 1.0 } else { 5.0 })).collect();
         let shown = corner_values(&step);
