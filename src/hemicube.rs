@@ -670,6 +670,17 @@ mod tests {
             sorted.dedup();
             assert_eq!(sorted.len(), touched.len(), "each element listed once");
         }
+        // A triangle whose side is BACKGROUND is skipped: with the top quad's two, what they
+        // would cover escapes (their form factor from the eye), and they are in no row.
+        let mut sides = vec![0; tris.len()];
+        sides[2..4].fill(BACKGROUND);
+        let mut h = Hemicube::new(64, tris.len());
+        let cov = h.render(&c, &DrawList::flat(&tris, &ids), &sides, 1e-4, Resolution::Full, &|| false).unwrap();
+        h.drain(|j, _| assert!(j != 2 && j != 3, "a skipped triangle, {j}, got a factor"));
+        let top = [4, 7, 6, 5].map(|k: usize| c[k].as_dvec3());
+        let exact = crate::analytic::point_to_polygon(DVec3::ZERO, DVec3::Z, &top);
+        assert!((cov.escaped - exact).abs() < 0.01 * exact, "{cov:?} against {exact}");
+        assert!((cov.elements + cov.escaped - 1.0).abs() < 1e-6, "{cov:?}");
     }
 
     #[test]
