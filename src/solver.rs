@@ -1432,6 +1432,21 @@ mod tests {
         assert!(zero > 0, "some grey patch shoots again with green and blue at zero");
     }
 
+    /// Each seed draws its own numbers for every shot: no shot's three coincide with the same
+    /// shot's under another seed, and they lie in [0, 1).
+    #[test]
+    fn each_seed_draws_its_own_shot_randoms() {
+        for shot in 0..256 {
+            let drawn: Vec<[f64; 3]> = (0..8).map(|seed| shot_randoms(seed, shot)).collect();
+            assert!(drawn.iter().flatten().all(|r| (0.0..1.0).contains(r)), "shot {shot}: {drawn:?}");
+            for (a, x) in drawn.iter().enumerate() {
+                for (b, y) in drawn.iter().enumerate().skip(a + 1) {
+                    assert!(x.iter().zip(y).all(|(p, q)| p != q), "shot {shot}: seeds {a} and {b} draw {x:?}, {y:?}");
+                }
+            }
+        }
+    }
+
     /// A shot in progress stops when the solve is cancelled or its deadline has passed, either
     /// one; a cancellation is named as such even past the deadline.
     #[test]
