@@ -1129,17 +1129,30 @@ mod tests {
         };
         let draws = 20_000;
         let mut hits = vec![0usize; members.len()];
+        // Per member, Σ d and Σ |d|² of the eyes' offsets d from its centroid.
+        let mut offsets = vec![(DVec3::ZERO, 0.0); members.len()];
         for i in 0..draws {
             let [a, b, t] = shot_randoms(7, i as u64);
             let (eye, _) = solver.power_sample(p, [a, b, t]);
             let k = members.iter().position(|&e| within(e, eye));
-            hits[k.unwrap_or_else(|| panic!("draw {i}: {eye} is in no member"))] += 1;
+            let k = k.unwrap_or_else(|| panic!("draw {i}: {eye} is in no member"));
+            hits[k] += 1;
+            let d = eye - mesh.elements[members[k] as usize].centroid;
+            offsets[k].0 += d;
+            offsets[k].1 += d.length_squared();
         }
         let total = (members.len() * (members.len() + 1) / 2) as f64;
         for (k, &h) in hits.iter().enumerate() {
             let expected = draws as f64 * (k + 1) as f64 / total;
             // Five times √expected, which bounds a binomial count's standard deviation.
             assert!((h as f64 - expected).abs() < 5.0 * expected.sqrt() + 1.0, "member {k}: {h} vs {expected}");
+            // Uniform over the (shrunk) member, the eyes average to its centroid: within five
+            // standard errors of the mean.
+            let (sum, squares) = offsets[k];
+            let n = h as f64;
+            let mean = sum / n;
+            let error = (squares / n).sqrt() / n.sqrt();
+            assert!(mean.length() < 5.0 * error, "member {k}: eyes average {mean} off its centroid ({error})");
         }
     }
 
