@@ -285,8 +285,19 @@ mod tests {
             let apex = (0..3)
                 .find(|&k| mesh.positions[mesh.faces[el.face as usize].v[k] as usize].dot(across) > 0.5)
                 .expect("apex");
-            let shown = shown[mesh.corner_group[3 * e + apex] as usize].0;
-            assert!((shown.r - 2.0).abs() < 1e-9, "tilt {tilt}: apex {shown:?}");
+            let apex_value = shown[mesh.corner_group[3 * e + apex] as usize].0;
+            assert!((apex_value.r - 2.0).abs() < 1e-9, "tilt {tilt}: apex {apex_value:?}");
+            // No element here has a gradient (the outer two have one neighbour each), so the
+            // vertex the middle one shares with the left one shows their values weighted by area
+            // over distance from centroid to vertex.
+            let shared = (0..3)
+                .find(|&k| mesh.positions[mesh.faces[el.face as usize].v[k] as usize].length() < 1e-6)
+                .expect("the vertex at the origin");
+            let (left, _) = mesh.elements.iter().enumerate().find(|(_, e)| at(e) < -0.5).expect("the left one");
+            let weight = |j: usize| mesh.elements[j].area / mesh.elements[j].centroid.length();
+            let want = (weight(e) * 2.0 + weight(left)) / (weight(e) + weight(left));
+            let got = shown[mesh.corner_group[3 * e + shared] as usize].0.r;
+            assert!((got - want).abs() < 1e-9, "tilt {tilt}: shared vertex {got} against {want}");
         }
     }
 }
