@@ -1008,6 +1008,9 @@ mod tests {
         assert!(members.len() >= 3, "{} members", members.len());
         assert_eq!(solver.spread_over_members(p), 0.0);
         assert!(solver.member_radiosity.len() == members.len() && solver.member_radiosity.iter().all(|&b| b == 0.0));
+        // With no power to weight them, the eye is the patch's centroid.
+        let patch = &mesh.patches[p.index()];
+        assert_eq!(solver.power_centroid(p), (patch.centroid, patch.normal));
         // One member lit, one negative (over-shot), the rest dark.
         for (k, &e) in members.iter().enumerate() {
             solver.radiosity[e as usize] = Radiosity(Rgb::splat([2.0, -1.0, 0.0][k.min(2)]));
