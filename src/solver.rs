@@ -1505,8 +1505,8 @@ mod tests {
         }
     }
 
-    /// The emitters' unshot power lands where their shots did. Two plates, a near-black emitter and a
-    /// dark grey receiver (ρ = 0.2, so its patches stay weaker than the emitter's): once the
+    /// The emitters' unshot power lands where their shots did. Two plates, a near-black emitter
+    /// and a dark grey receiver (ρ = 0.2, so its patches stay weaker than the emitter's): once the
     /// emitter has shot enough of its patches for the shapes to count (β ≥ ½; ω = 1: nothing
     /// over-shot), and before anything reflected shoots, the display adds to each element
     /// `ρ (H + β f Φ_e d_j / (A_j Σ d))`: `H` the even part (all an element gets that nothing has
@@ -1548,7 +1548,8 @@ mod tests {
         let emitters = emitting.iter().fold(Rgb::ZERO, |a, p| a + solver.unshot[p.index()].0);
         let direct = emitters * (ambient_shape(solver.unshot_fraction()) * solver.landed_fraction());
         let to_land = solver.ambient().0 * mesh.element_area();
-        assert!(direct.min_channel() > 0.0 && off(direct, to_land) > 0.0, "{direct:?} of {to_land:?}");
+        // A share of all that is still to land, and not the whole of it.
+        assert!(direct.min_channel() > 0.0 && (to_land - direct).min_channel() > 0.0, "{direct:?} of {to_land:?}");
         let landed: Vec<Rgb> = solver.landed.iter().map(|l| Rgb::from_f32(l[0])).collect();
         let total = landed.iter().fold(Rgb::ZERO, |a, &d| a + d);
         let mut lit = 0;
